@@ -1,0 +1,1 @@
+"""The regrace-slam command line: a thin layer over the library."""

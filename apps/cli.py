@@ -1,0 +1,61 @@
+"""Entry point of the ``regrace-slam`` command. Each command group lives in its own module with a
+``register(app)`` function; bad input (``InputError``) becomes one error line and exit code 2."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import typer
+from rich.console import Console
+
+from regrace_slam.errors import InputError
+
+app = typer.Typer(
+    name="regrace-slam",
+    help="LiDAR SLAM with REGRACE loop closures on KITTI-format sequences.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+
+@app.callback()
+def _root() -> None:
+    """LiDAR SLAM with REGRACE loop closures on KITTI-format sequences."""
+
+
+COMMAND_MODULES = (
+    "apps.config_cmd",
+)
+
+for _module in COMMAND_MODULES:
+    importlib.import_module(_module).register(app)
+
+err_console = Console(stderr=True)
+
+
+def main() -> None:
+    try:
+        app(standalone_mode=False)
+    except InputError as err:
+        err_console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        err_console.print("[yellow]interrupted[/]")
+        sys.exit(130)
+    except typer.Exit as ex:
+        sys.exit(ex.exit_code)
+    except (typer.Abort,):
+        sys.exit(1)
+    except Exception as err:
+        # Usage errors of typer's click layer know how to show themselves.
+        if hasattr(err, "show") and hasattr(err, "exit_code"):
+            err.show()
+            sys.exit(err.exit_code)
+        raise
+
+
+if __name__ == "__main__":
+    main()

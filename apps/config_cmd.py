@@ -1,0 +1,18 @@
+"""``regrace-slam config``: print the full configuration (defaults, or a file's over them) as YAML."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from regrace_slam.config import dump_config, load_config
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("config")
+    def config_command(
+        file: Path = typer.Argument(None, help="a YAML file to validate and show merged over the defaults"),
+    ) -> None:
+        """Print the configuration tree as YAML (redirect it to a file to edit it)."""
+        typer.echo(dump_config(load_config(file)), nl=False)

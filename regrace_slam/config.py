@@ -1,0 +1,175 @@
+"""One typed configuration tree for every stage, with the defaults of DESIGN.md section 4.
+
+Load with ``load_config(path)``, dump with ``dump_config(cfg)``. Unknown keys and bad values raise
+``ConfigError`` naming the dotted key.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from regrace_slam.errors import InputError
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class InputConfig(Section):
+    # auto: the sequence's own labels when it has them, else the label-free mode.
+    labels: Literal["auto", "gt", "predicted", "none"] = "auto"
+    # Folder (beside velodyne/) with per-scan predicted labels, used by labels=predicted.
+    predicted_dir: str = "predictions"
+
+
+class OdometryConfig(Section):
+    """KISS-ICP settings (its own defaults)."""
+
+    max_range: float = Field(100.0, gt=0)
+    min_range: float = Field(0.0, ge=0)
+    deskew: bool = False
+    voxel_size: float | None = Field(None, gt=0)
+    max_points_per_voxel: int = Field(20, ge=1)
+    initial_threshold: float = Field(2.0, gt=0)
+    min_motion_th: float = Field(0.1, ge=0)
+    max_num_iterations: int = Field(500, ge=1)
+    convergence_criterion: float = Field(1e-4, gt=0)
+    max_num_threads: int = Field(0, ge=0)
+
+
+class SubmapConfig(Section):
+    window_m: float = Field(20.0, gt=0, description="3D distance from the window's first scan that closes it")
+    voxel_m: float = Field(0.1, gt=0)
+    stride_m: float = Field(
+        5.0, ge=0, description="distance between the first scans of consecutive submaps; 0: one per scan"
+    )
+
+
+class ObjectConfig(Section):
+    eps_m: float = Field(0.5, gt=0)
+    min_samples: int = Field(2, ge=1)
+    min_voxels: int = Field(800, ge=1)
+    excluded_classes: list[int] = [0, 1, 40, 44, 48, 49, 60, 72, 70, 99]
+    points_per_object: int = Field(1024, ge=8)
+    normal_neighbours: int = Field(32, ge=3)
+    # Label-free mode: ground plane removal, then Euclidean clustering of the rest.
+    ground_threshold_m: float = Field(0.25, gt=0)
+    labelfree_eps_m: float = Field(0.5, gt=0)
+    labelfree_min_voxels: int = Field(800, ge=1)
+
+
+class ModelConfig(Section):
+    points_per_object: int = Field(1024, ge=8, description="points fed to RIConv++ per object")
+    stage_points: list[int] = [1024, 512]
+    stage_neighbours: list[int] = [8, 16]
+    stage_channels: list[int] = [32, 64, 128]
+    graph_k: int = Field(30, ge=1)
+    descriptor_dim: int = Field(256, ge=8)
+    gem_p: float = Field(3.0, gt=0)
+    weights: str | None = Field(None, description="path to weights; None: the shipped ones")
+
+
+class TrainingConfig(Section):
+    positive_m: float = Field(3.0, gt=0)
+    negative_m: float = Field(20.0, gt=0)
+    margin: float = Field(1.0, gt=0)
+    lr: float = Field(1e-4, gt=0)
+    refine_lr: float = Field(1e-5, gt=0)
+    epochs: int = Field(20, ge=1)
+    refine_epochs: int = Field(0, ge=0)
+    batch_pairs: int = Field(8, ge=2)
+    seed: int = 0
+    rotation_augmentation: bool = True
+
+
+class LoopConfig(Section):
+    time_exclusion_s: float = Field(30.0, ge=0)
+    top_k: int = Field(20, ge=1)
+    ransac_iterations: int = Field(1000, ge=1)
+    ransac_sample: int = Field(4, ge=3)
+    edge_ratio: float = Field(0.8, gt=0, le=1)
+    inlier_m: float = Field(1.0, gt=0)
+    consistency_tolerance_m: float = Field(1.0, gt=0, description="d_t of the consistency score")
+    threshold: float = Field(5.0, ge=0, description="a revisit if the consistency score exceeds this")
+    seed: int = 0
+
+
+class RegistrationConfig(Section):
+    method: Literal["point_to_point", "point_to_plane"] = "point_to_plane"
+    threshold_m: float = Field(0.5, gt=0)
+    max_iterations: int = Field(50, ge=1)
+    min_fitness: float = Field(0.3, ge=0, le=1)
+    max_rmse_m: float = Field(0.3, gt=0)
+
+
+class BackendConfig(Section):
+    prior_sigmas: list[float] = Field([1e-3] * 6, min_length=6, max_length=6)
+    # (roll, pitch, yaw in rad, x, y, z in m): GTSAM's Pose3 order, rotation first.
+    odometry_sigmas: list[float] = Field([0.01, 0.01, 0.01, 0.1, 0.1, 0.1], min_length=6, max_length=6)
+    odometry_scale_with_distance: bool = False
+    robust_kernel: Literal["none", "cauchy", "huber", "dcs", "geman_mcclure"] = "cauchy"
+    kernel_parameter: float = Field(1.0, gt=0)
+    gnc_verification: bool = True
+    relinearize_threshold: float = Field(0.01, gt=0)
+
+
+class SimulationConfig(Section):
+    seed: int = 0
+    route: str = "town"
+
+
+class Config(Section):
+    input: InputConfig = InputConfig()
+    odometry: OdometryConfig = OdometryConfig()
+    submaps: SubmapConfig = SubmapConfig()
+    objects: ObjectConfig = ObjectConfig()
+    model: ModelConfig = ModelConfig()
+    training: TrainingConfig = TrainingConfig()
+    loops: LoopConfig = LoopConfig()
+    registration: RegistrationConfig = RegistrationConfig()
+    backend: BackendConfig = BackendConfig()
+    simulation: SimulationConfig = SimulationConfig()
+
+
+class ConfigError(InputError):
+    pass
+
+
+def _format_validation(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"])
+        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"]
+        parts.append(f"{key}: {msg}")
+    return "; ".join(parts)
+
+
+def config_from_dict(data: dict | None, source: str | Path | None = None) -> Config:
+    try:
+        return Config.model_validate(data or {})
+    except ValidationError as err:
+        raise ConfigError(source, _format_validation(err)) from None
+
+
+def load_config(path: str | Path | None) -> Config:
+    """The configuration in ``path`` (YAML) over the defaults; the defaults when ``path`` is None."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(path, "configuration file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(path, f"not valid YAML ({err})") from None
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(path, "top level must be a mapping of sections")
+    return config_from_dict(data, path)
+
+
+def dump_config(cfg: Config) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
