@@ -20,15 +20,12 @@ app = typer.Typer(
 )
 
 
-
 @app.callback()
 def _root() -> None:
     """LiDAR SLAM with REGRACE loop closures on KITTI-format sequences."""
 
 
-COMMAND_MODULES = (
-    "apps.config_cmd",
-)
+COMMAND_MODULES = ("apps.config_cmd",)
 
 for _module in COMMAND_MODULES:
     importlib.import_module(_module).register(app)
@@ -47,7 +44,7 @@ def main() -> None:
         sys.exit(130)
     except typer.Exit as ex:
         sys.exit(ex.exit_code)
-    except (typer.Abort,):
+    except typer.Abort:
         sys.exit(1)
     except Exception as err:
         # Usage errors of typer's click layer know how to show themselves.

@@ -47,6 +47,7 @@ class SubmapConfig(Section):
     stride_m: float = Field(
         5.0, ge=0, description="distance between the first scans of consecutive submaps; 0: one per scan"
     )
+    max_scans: int = Field(400, ge=1, description="a window also closes after this many scans (a parked car)")
 
 
 class ObjectConfig(Section):
@@ -67,9 +68,12 @@ class ModelConfig(Section):
     stage_points: list[int] = [1024, 512]
     stage_neighbours: list[int] = [8, 16]
     stage_channels: list[int] = [32, 64, 128]
-    graph_k: int = Field(30, ge=1)
+    graph_k: int = Field(30, ge=1, description="kNN graph; fully connected for graph_k + 1 objects or fewer")
+    edge_channels: int = Field(64, ge=1)
+    egnn_hidden: list[int] = [128, 256]
+    egnn_channels: list[int] = [256, 512]
     descriptor_dim: int = Field(256, ge=8)
-    gem_p: float = Field(3.0, gt=0)
+    gem_p: float = Field(3.0, gt=0, description="initial GeM exponent (learned)")
     weights: str | None = Field(None, description="path to weights; None: the shipped ones")
 
 
@@ -102,8 +106,12 @@ class RegistrationConfig(Section):
     method: Literal["point_to_point", "point_to_plane"] = "point_to_plane"
     threshold_m: float = Field(0.5, gt=0)
     max_iterations: int = Field(50, ge=1)
-    min_fitness: float = Field(0.3, ge=0, le=1)
-    max_rmse_m: float = Field(0.3, gt=0)
+    min_fitness: float = Field(0.3, ge=0, le=1, description="reject: fewer source points matched than this")
+    max_rmse_m: float = Field(0.3, gt=0, description="reject: a larger RMSE over the matched points")
+    # Neighbouring points' errors are correlated, so the information matrix counts at most this many
+    # correspondences, each with the noise of the fit's RMSE (floored at information_min_sigma_m).
+    information_max_points: int = Field(500, ge=1)
+    information_min_sigma_m: float = Field(0.05, gt=0)
 
 
 class BackendConfig(Section):

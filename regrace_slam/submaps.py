@@ -6,6 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from regrace_slam.config import SubmapConfig
+from regrace_slam.io.kitti import Frame
+from regrace_slam.semantics import NUM_CLASSES, index_to_raw, raw_to_index
+
 
 @dataclass
 class Submap:
@@ -27,3 +31,181 @@ class Submap:
     @property
     def position(self) -> np.ndarray:
         return self.pose[:3, 3]
+
+
+def voxelize(
+    points: np.ndarray, classes: np.ndarray | None, probabilities: np.ndarray | None, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel means of ``points`` and the mean class-probability vector of each voxel.
+
+    Probabilities come either as hard class indices ``classes`` (averaged as one-hot vectors) or as
+    rows of ``probabilities``; returns (V, 3) float32 positions and (V, NUM_CLASSES) float32."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    if keys.max() >= 1 << 21:
+        raise ValueError("submap spans more than 2^21 voxels along an axis")
+    packed = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+    _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    n_vox = counts.shape[0]
+    centres = np.stack([np.bincount(inverse, points[:, j], n_vox) for j in range(3)], axis=1)
+    centres /= counts[:, None]
+    if probabilities is not None:
+        probs = np.zeros((n_vox, NUM_CLASSES), dtype=np.float64)
+        np.add.at(probs, inverse, probabilities)
+    else:
+        probs = np.bincount(inverse * NUM_CLASSES + classes, minlength=n_vox * NUM_CLASSES)
+        probs = probs.reshape(n_vox, NUM_CLASSES).astype(np.float64)
+    probs /= counts[:, None]
+    return centres.astype(np.float32), probs.astype(np.float32)
+
+
+@dataclass
+class _BufferedScan:
+    points: np.ndarray  # (N, 3) float32, scan frame
+    classes: np.ndarray | None  # (N,) uint8 learning-class index (hard labels)
+    probabilities: np.ndarray | None  # (N, C) float16
+    pose: np.ndarray  # T_world_scan
+    timestamp: float
+
+
+@dataclass
+class _Window:
+    start: int
+    end: int  # last scan index in the window (inclusive)
+
+
+class SubmapBuilder:
+    """Streams scans with their poses and emits each submap as soon as its window closes.
+
+    A window starting at scan s holds s, s+1, ... while the sensor stays within ``window_m`` (3D) of
+    scan s. With ``stride_m`` 0 every scan starts a window; otherwise a new window starts once the
+    sensor is ``stride_m`` from the previous window's first scan. Only the scans of open windows are
+    kept in memory."""
+
+    def __init__(self, cfg: SubmapConfig):
+        self.cfg = cfg
+        self._scans: dict[int, _BufferedScan] = {}
+        self._open: list[_Window] = []
+        self._last_start: int | None = None
+        self._next_id = 0
+
+    def add(self, frame: Frame, pose: np.ndarray) -> list[Submap]:
+        """Buffer one scan (its pose T_world_scan); return the submaps this scan closed."""
+        i = frame.index
+        self._scans[i] = _buffer(frame, pose)
+        position = pose[:3, 3]
+        closed = []
+        still_open = []
+        for w in self._open:
+            start_pos = self._scans[w.start].pose[:3, 3]
+            too_far = np.linalg.norm(position - start_pos) > self.cfg.window_m
+            if too_far or (i - w.start) >= self.cfg.max_scans:
+                closed.append(w)
+            else:
+                w.end = i
+                still_open.append(w)
+        self._open = still_open
+        if self._starts_window(i, position):
+            self._open.append(_Window(i, i))
+            self._last_start = i
+        submaps = [self._build(w) for w in closed]
+        self._prune()
+        return submaps
+
+    def finish(self) -> list[Submap]:
+        """Close the windows still open at the end of the sequence that span at least half a window."""
+        submaps = []
+        for w in self._open:
+            extent = np.linalg.norm(self._scans[w.end].pose[:3, 3] - self._scans[w.start].pose[:3, 3])
+            if extent >= 0.5 * self.cfg.window_m:
+                submaps.append(self._build(w))
+        self._open = []
+        self._scans.clear()
+        return submaps
+
+    def _starts_window(self, i: int, position: np.ndarray) -> bool:
+        if self._last_start is None or self.cfg.stride_m == 0:
+            return True
+        return np.linalg.norm(position - self._scans[self._last_start].pose[:3, 3]) >= self.cfg.stride_m
+
+    def _prune(self) -> None:
+        keep_from = min([w.start for w in self._open] + [self._last_start or 0])
+        for i in [k for k in self._scans if k < keep_from]:
+            del self._scans[i]
+
+    def _build(self, w: _Window) -> Submap:
+        scan_ids = np.arange(w.start, w.end + 1)
+        submap = fuse_scans(self._next_id, scan_ids, [self._scans[i] for i in scan_ids], self.cfg.voxel_m)
+        self._next_id += 1
+        return submap
+
+
+def _buffer(frame: Frame, pose: np.ndarray) -> _BufferedScan:
+    classes = probs = None
+    if frame.probabilities is not None:
+        probs = frame.probabilities.astype(np.float16)
+    else:
+        raw = frame.semantic if frame.semantic is not None else np.zeros(len(frame.points), np.uint16)
+        classes = raw_to_index(raw).astype(np.uint8)
+    return _BufferedScan(
+        frame.points.astype(np.float32), classes, probs, np.asarray(pose, float), frame.timestamp
+    )
+
+
+def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[_BufferedScan], voxel_m: float) -> Submap:
+    """One submap from consecutive scans, in the frame of the middle one."""
+    mid = len(scans) // 2
+    anchor_pose = scans[mid].pose
+    inv_anchor = np.linalg.inv(anchor_pose)
+    use_probs = any(s.probabilities is not None for s in scans)
+    clouds, labels = [], []
+    for s in scans:  # one vectorized transform per scan
+        rel = inv_anchor @ s.pose
+        clouds.append(s.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3])
+        if use_probs:
+            labels.append(s.probabilities if s.probabilities is not None else one_hot_index(s.classes))
+        else:
+            labels.append(s.classes)
+    labels = np.concatenate(labels)
+    centres, probabilities = voxelize(
+        np.concatenate(clouds),
+        None if use_probs else labels.astype(np.int64),
+        labels.astype(np.float32) if use_probs else None,
+        voxel_m,
+    )
+    return Submap(
+        id=submap_id,
+        scan_ids=np.asarray(scan_ids, dtype=np.int64),
+        anchor_scan=int(scan_ids[mid]),
+        pose=anchor_pose.copy(),
+        timestamp=scans[mid].timestamp,
+        points=centres,
+        probabilities=probabilities,
+        labels=index_to_raw(probabilities.argmax(axis=1)),
+    )
+
+
+def submap_from_frames(
+    frames: list[Frame], poses: list[np.ndarray] | np.ndarray, voxel_m: float = 0.1, submap_id: int = 0
+) -> Submap:
+    """A submap from an explicit list of consecutive scans and their poses (T_world_scan)."""
+    if not frames:
+        raise ValueError("a submap needs at least one scan")
+    scans = [_buffer(f, p) for f, p in zip(frames, poses)]
+    return fuse_scans(submap_id, np.array([f.index for f in frames]), scans, voxel_m)
+
+
+def one_hot_index(classes: np.ndarray) -> np.ndarray:
+    out = np.zeros((classes.shape[0], NUM_CLASSES), dtype=np.float32)
+    out[np.arange(classes.shape[0]), classes] = 1.0
+    return out
+
+
+def build_submaps(sequence, poses: np.ndarray, cfg: SubmapConfig, progress=None):
+    """Yield the submaps of a whole sequence given one pose per scan (streaming over the scans)."""
+    builder = SubmapBuilder(cfg)
+    for i in range(len(sequence)):
+        yield from builder.add(sequence.frame(i), poses[i])
+        if progress:
+            progress(1)
+    yield from builder.finish()

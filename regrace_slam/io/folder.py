@@ -1,0 +1,86 @@
+"""A plain folder of scans (.bin/.pcd/.ply/...) with no poses, calibration or labels, read through
+kiss-icp's generic dataloader; and ``open_sequence``, which picks the right reader for a path."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from regrace_slam.errors import InputError
+from regrace_slam.io.kitti import Frame, InputWarning, KittiSequence
+
+SCAN_PERIOD_S = 0.1  # timestamps of a folder without times.txt: a 10 Hz sensor
+
+
+class FolderSequence:
+    """Scans in a plain folder, in natural file-name order; timestamps assume a 10 Hz sensor."""
+
+    calib = None
+    gt_poses = None
+    has_labels = False
+    poses_file = None
+
+    def __init__(self, folder: str | Path):
+        from kiss_icp.datasets.generic import GenericDataset
+
+        self.root = Path(folder)
+        if not self.root.is_dir():
+            raise InputError(self.root, "sequence folder does not exist")
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                self._dataset = GenericDataset(self.root)
+        except (ValueError, SystemExit):
+            raise InputError(
+                self.root, "no point-cloud scans (.bin, .pcd, .ply, ...) in the folder"
+            ) from None
+        self.scan_files = [Path(f) for f in self._dataset.scan_files]
+        self.name = self.root.name
+        self.frame_ids = np.arange(len(self.scan_files), dtype=np.int64)
+        self.times = self.frame_ids * SCAN_PERIOD_S
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    def __getitem__(self, index: int) -> Frame:
+        return self.frame(index)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self.frame(i)
+
+    def frame(self, index: int) -> Frame:
+        path = self.scan_files[index]
+        if path.suffix == ".bin" and path.stat().st_size % 16 != 0:
+            raise InputError(path, f"size {path.stat().st_size} bytes is not a multiple of 16")
+        points, _ = self._dataset.read_point_cloud(str(path))
+        finite = np.isfinite(points).all(axis=1)
+        if not finite.all():
+            warnings.warn(
+                f"{path}: dropped {int((~finite).sum())} non-finite points", InputWarning, stacklevel=2
+            )
+            points = points[finite]
+        if points.shape[0] == 0:
+            raise InputError(path, "empty scan (no points)")
+        return Frame(
+            index=index,
+            frame_id=index,
+            points=points,
+            intensity=np.zeros(points.shape[0], dtype=np.float32),
+            timestamp=float(self.times[index]),
+        )
+
+
+def open_sequence(path: str | Path, labels: str = "auto", predicted_dir: str = "predictions", **files):
+    """A KITTI-layout sequence when ``path`` has a velodyne/ folder, else a plain folder of scans."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "sequence folder does not exist")
+    if (path / "velodyne").is_dir():
+        return KittiSequence(path, labels=labels, predicted_dir=predicted_dir, **files)
+    if labels in ("gt", "predicted"):
+        raise InputError(path, f"labels={labels} needs a KITTI-layout sequence with velodyne/ and labels/")
+    return FolderSequence(path)

@@ -1,0 +1,248 @@
+"""Lazy reader of a KITTI odometry / SemanticKITTI sequence folder.
+
+Layout (DESIGN.md section 3): ``SEQ/velodyne/NNNNNN.bin`` (float32 x, y, z, intensity),
+``SEQ/labels/NNNNNN.label`` (uint32: semantic | instance << 16), optional per-point class
+probabilities ``SEQ/probabilities/NNNNNN.npy`` (N, 20) over the learning classes, ``SEQ/calib.txt``,
+``SEQ/times.txt`` and ground truth in ``SEQ/poses.txt`` or ``ROOT/poses/XX.txt``.
+Only the small text files are read on opening; scans are read one at a time.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from regrace_slam.errors import InputError
+from regrace_slam.io.trajectory import read_kitti_poses
+from regrace_slam.semantics import NUM_CLASSES
+
+
+class InputWarning(UserWarning):
+    """Recoverable problems in input data (e.g. non-finite points that were dropped)."""
+
+
+@dataclass
+class Frame:
+    """One scan with everything known about its points, all arrays aligned row by row."""
+
+    index: int  # position in the sequence
+    frame_id: int  # KITTI frame number (file stem)
+    points: np.ndarray  # (N, 3) float64
+    intensity: np.ndarray  # (N,) float32
+    semantic: np.ndarray | None = None  # (N,) uint16 raw SemanticKITTI ids
+    instance: np.ndarray | None = None  # (N,) uint16
+    probabilities: np.ndarray | None = None  # (N, NUM_CLASSES) float32
+    timestamp: float = 0.0
+
+
+def read_calib(path: str | Path) -> np.ndarray:
+    """T_cam_velo (the ``Tr:`` line of a KITTI calib.txt) as a 4x4 matrix."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "calibration file not found")
+    entries: dict[str, str] = {}
+    for line in path.read_text().splitlines():
+        if ":" in line:
+            key, value = line.split(":", 1)
+            entries[key.strip()] = value
+    if "Tr" not in entries:
+        raise InputError(path, "no 'Tr:' line (velodyne-to-camera transform)")
+    try:
+        values = np.array([float(v) for v in entries["Tr"].split()], dtype=np.float64)
+    except ValueError:
+        raise InputError(path, "'Tr:' line holds a value that is not a number") from None
+    if values.size != 12 or not np.all(np.isfinite(values)):
+        raise InputError(path, f"'Tr:' line must hold 12 finite numbers, found {values.size}")
+    tr = np.eye(4)
+    tr[:3, :4] = values.reshape(3, 4)
+    return tr
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    """Timestamps in seconds, one per line."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "timestamps file not found")
+    try:
+        times = np.loadtxt(path, dtype=np.float64, ndmin=1)
+    except ValueError as err:
+        raise InputError(path, f"malformed timestamps ({err})") from None
+    if times.ndim != 1 or times.size == 0:
+        raise InputError(path, "expected one timestamp per line")
+    if not np.all(np.isfinite(times)):
+        raise InputError(path, "non-finite timestamp")
+    return times
+
+
+def read_bin(path: Path) -> np.ndarray:
+    """(N, 4) float32 x, y, z, intensity of a KITTI .bin scan."""
+    size = path.stat().st_size
+    if size % 16 != 0:
+        raise InputError(path, f"size {size} bytes is not a multiple of 16 (float32 x, y, z, intensity)")
+    if size == 0:
+        raise InputError(path, "empty scan (no points)")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+
+
+def read_label(path: Path, expected: int, scan: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(semantic, instance) uint16 arrays of a SemanticKITTI .label file."""
+    size = path.stat().st_size
+    if size % 4 != 0 or size // 4 != expected:
+        raise InputError(path, f"{size // 4} labels for {expected} points in {scan.name}")
+    raw = np.fromfile(path, dtype=np.uint32)
+    return (raw & 0xFFFF).astype(np.uint16), (raw >> 16).astype(np.uint16)
+
+
+def velo_poses_from_camera(poses_cam: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """T_velo_i = inv(Tr) @ P_i @ Tr: KITTI camera-frame poses to the LiDAR frame."""
+    return np.linalg.inv(tr)[None] @ poses_cam @ tr[None]
+
+
+def camera_poses_from_velo(poses_velo: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """P_i = Tr @ T_velo_i @ inv(Tr): LiDAR-frame poses to KITTI's camera frame."""
+    return tr[None] @ poses_velo @ np.linalg.inv(tr)[None]
+
+
+class KittiSequence:
+    """One KITTI-layout sequence folder, read lazily.
+
+    ``labels``: ``auto`` (ground-truth labels when the folder has them), ``gt``, ``predicted``
+    (labels from ``predicted_dir``), or ``none``. ``calib_file``, ``times_file`` and ``poses_file``
+    override the files inside the folder."""
+
+    def __init__(
+        self,
+        seq_dir: str | Path,
+        labels: str = "auto",
+        predicted_dir: str = "predictions",
+        calib_file: str | Path | None = None,
+        times_file: str | Path | None = None,
+        poses_file: str | Path | None = None,
+    ):
+        self.root = Path(seq_dir)
+        if not self.root.is_dir():
+            raise InputError(self.root, "sequence folder does not exist")
+        velodyne = self.root / "velodyne"
+        if not velodyne.is_dir():
+            raise InputError(self.root, "no velodyne/ folder (expected KITTI layout SEQ/velodyne/NNNNNN.bin)")
+        self.scan_files = sorted(velodyne.glob("*.bin"))
+        if not self.scan_files:
+            raise InputError(velodyne, "no .bin scans in the folder")
+        try:
+            self.frame_ids = np.array([int(f.stem) for f in self.scan_files], dtype=np.int64)
+        except ValueError:
+            raise InputError(velodyne, "scan file names must be frame numbers (NNNNNN.bin)") from None
+        self.name = self.root.name
+
+        self.calib = read_calib(calib_file or self.root / "calib.txt")
+        times_path = Path(times_file or self.root / "times.txt")
+        times = read_times(times_path)
+        if times.size <= self.frame_ids.max():
+            raise InputError(
+                times_path, f"{times.size} timestamps for scans up to frame {self.frame_ids.max()}"
+            )
+        self.times = times[self.frame_ids]
+
+        self.poses_file = self._find_poses(poses_file)
+        self.gt_poses: np.ndarray | None = None
+        if self.poses_file is not None:
+            cam = read_kitti_poses(self.poses_file)
+            if cam.shape[0] <= self.frame_ids.max():
+                raise InputError(
+                    self.poses_file,
+                    f"{cam.shape[0]} poses for {len(self.scan_files)} scans "
+                    f"(frames up to {self.frame_ids.max()})",
+                )
+            self.gt_poses = velo_poses_from_camera(cam[self.frame_ids], self.calib)
+
+        self.label_dir = self._label_dir(labels, predicted_dir)
+        probs = self.root / "probabilities"
+        self.probability_dir = probs if probs.is_dir() and self.label_dir is not None else None
+
+    def _find_poses(self, poses_file: str | Path | None) -> Path | None:
+        if poses_file is not None:
+            path = Path(poses_file)
+            if not path.is_file():
+                raise InputError(path, "poses file not found")
+            return path
+        for path in (self.root / "poses.txt", self.root.parent.parent / "poses" / f"{self.name}.txt"):
+            if path.is_file():
+                return path
+        return None
+
+    def _label_dir(self, mode: str, predicted_dir: str) -> Path | None:
+        gt = self.root / "labels"
+        if mode == "auto":
+            return gt if gt.is_dir() else None
+        if mode == "gt":
+            if not gt.is_dir():
+                raise InputError(gt, "labels=gt but the sequence has no labels/ folder")
+            return gt
+        if mode == "predicted":
+            pred = self.root / predicted_dir
+            if not pred.is_dir():
+                raise InputError(pred, "labels=predicted but the predictions folder does not exist")
+            return pred
+        if mode == "none":
+            return None
+        raise InputError(None, f"unknown labels mode {mode!r} (auto, gt, predicted, none)")
+
+    @property
+    def has_labels(self) -> bool:
+        return self.label_dir is not None
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    def __getitem__(self, index: int) -> Frame:
+        return self.frame(index)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self.frame(i)
+
+    def frame(self, index: int) -> Frame:
+        """Scan ``index`` with its labels (and probabilities), non-finite points dropped."""
+        scan_file = self.scan_files[index]
+        xyzi = read_bin(scan_file)
+        frame = Frame(
+            index=index,
+            frame_id=int(self.frame_ids[index]),
+            points=xyzi[:, :3].astype(np.float64),
+            intensity=xyzi[:, 3].copy(),
+            timestamp=float(self.times[index]),
+        )
+        if self.label_dir is not None:
+            label_file = self.label_dir / f"{scan_file.stem}.label"
+            if not label_file.is_file():
+                raise InputError(label_file, "label file missing for scan")
+            frame.semantic, frame.instance = read_label(label_file, xyzi.shape[0], scan_file)
+            if self.probability_dir is not None:
+                frame.probabilities = self._read_probabilities(scan_file, xyzi.shape[0])
+        finite = np.isfinite(xyzi).all(axis=1)
+        if not finite.all():
+            warnings.warn(
+                f"{scan_file}: dropped {int((~finite).sum())} points with NaN or infinite values",
+                InputWarning,
+                stacklevel=2,
+            )
+            frame.points, frame.intensity = frame.points[finite], frame.intensity[finite]
+            for field in ("semantic", "instance", "probabilities"):
+                value = getattr(frame, field)
+                if value is not None:
+                    setattr(frame, field, value[finite])
+            if frame.points.shape[0] == 0:
+                raise InputError(scan_file, "empty scan (no finite points)")
+        return frame
+
+    def _read_probabilities(self, scan_file: Path, expected: int) -> np.ndarray | None:
+        path = self.probability_dir / f"{scan_file.stem}.npy"
+        if not path.is_file():
+            return None
+        probs = np.load(path)
+        if probs.shape != (expected, NUM_CLASSES):
+            raise InputError(path, f"shape {probs.shape}, expected ({expected}, {NUM_CLASSES})")
+        return probs.astype(np.float32)

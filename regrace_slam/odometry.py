@@ -1,0 +1,134 @@
+"""KISS-ICP odometry, one pose (T_world_scan, world = first scan) per scan, with an on-disk cache so a
+second run, or a resumed one, does not recompute what it already has."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from regrace_slam.config import OdometryConfig
+from regrace_slam.io.atomic import atomic_path
+from regrace_slam.io.kitti import Frame
+
+
+def kiss_config(cfg: OdometryConfig):
+    """The kiss-icp configuration equivalent to ours (voxel size defaults to max_range / 100)."""
+    from kiss_icp.config import KISSConfig
+
+    kc = KISSConfig()
+    kc.data.max_range = cfg.max_range
+    kc.data.min_range = cfg.min_range
+    kc.data.deskew = cfg.deskew
+    kc.mapping.voxel_size = cfg.voxel_size if cfg.voxel_size is not None else cfg.max_range / 100.0
+    kc.mapping.max_points_per_voxel = cfg.max_points_per_voxel
+    kc.adaptive_threshold.initial_threshold = cfg.initial_threshold
+    kc.adaptive_threshold.min_motion_th = cfg.min_motion_th
+    kc.registration.max_num_iterations = cfg.max_num_iterations
+    kc.registration.convergence_criterion = cfg.convergence_criterion
+    kc.registration.max_num_threads = cfg.max_num_threads
+    return kc
+
+
+class KissOdometry:
+    """Streaming KISS-ICP: ``register(frame)`` returns the scan's pose in the first scan's frame."""
+
+    def __init__(self, cfg: OdometryConfig):
+        from kiss_icp.kiss_icp import KissICP
+
+        self.cfg = cfg
+        self._icp = KissICP(kiss_config(cfg))
+        self.poses: list[np.ndarray] = []
+
+    def register(self, frame: Frame, timestamps: np.ndarray | None = None) -> np.ndarray:
+        stamps = np.asarray([] if timestamps is None else timestamps, dtype=np.float64)
+        self._icp.register_frame(np.ascontiguousarray(frame.points, dtype=np.float64), stamps)
+        pose = self._icp.last_pose.copy()
+        self.poses.append(pose)
+        return pose
+
+    def restore(self, frames: list[Frame], poses: np.ndarray) -> None:
+        """Continue after a cached prefix: rebuild the local map from the last frames at their poses.
+
+        ``frames``/``poses`` are the last few scans of the prefix (oldest first); all earlier cached
+        poses are appended by the caller through ``self.poses``."""
+        for frame, pose in zip(frames, poses):
+            _, downsampled = self._icp.voxelize(
+                self._icp.preprocessor.preprocess(
+                    np.ascontiguousarray(frame.points, dtype=np.float64), np.array([]), np.eye(4)
+                )
+            )
+            self._icp.local_map.update(downsampled, pose)
+        self._icp.last_pose = poses[-1].copy()
+        self._icp.last_delta = np.linalg.inv(poses[-2]) @ poses[-1] if len(poses) > 1 else np.eye(4)
+
+
+def odometry_fingerprint(cfg: OdometryConfig, sequence_root: Path, n_scans: int) -> str:
+    """Identifies what a cache was computed from, so a changed config or sequence invalidates it."""
+    payload = json.dumps(
+        {"cfg": cfg.model_dump(mode="json"), "root": str(Path(sequence_root).resolve()), "n": n_scans},
+        sort_keys=True,
+    )
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+class OdometryCache:
+    """Odometry poses of a prefix of a sequence, stored as ``odometry_cache.npz`` in a run folder."""
+
+    def __init__(self, folder: str | Path, fingerprint: str):
+        self.path = Path(folder) / "odometry_cache.npz"
+        self.fingerprint = fingerprint
+
+    def load(self) -> np.ndarray:
+        """The cached poses (K, 4, 4); empty when there is no valid cache."""
+        if not self.path.is_file():
+            return np.zeros((0, 4, 4))
+        try:
+            with np.load(self.path) as data:
+                if str(data["fingerprint"]) != self.fingerprint:
+                    return np.zeros((0, 4, 4))
+                return data["poses"].astype(np.float64)
+        except (OSError, KeyError, ValueError):
+            return np.zeros((0, 4, 4))
+
+    def save(self, poses: np.ndarray | list[np.ndarray]) -> None:
+        with atomic_path(self.path) as tmp:
+            np.savez(tmp, poses=np.asarray(poses, dtype=np.float64), fingerprint=self.fingerprint)
+
+
+def run_odometry(
+    sequence, cfg: OdometryConfig, cache_dir: str | Path | None = None, progress=None, save_every: int = 100
+) -> np.ndarray:
+    """Poses (N, 4, 4) of every scan of ``sequence``, reusing and extending the cache in ``cache_dir``.
+
+    ``progress``: optional callable advanced once per scan."""
+    n = len(sequence)
+    cache = None
+    poses = np.zeros((0, 4, 4))
+    if cache_dir is not None:
+        cache = OdometryCache(cache_dir, odometry_fingerprint(cfg, sequence.root, n))
+        poses = cache.load()[:n]
+    done = poses.shape[0]
+    if done == n:
+        if progress:
+            progress(n)
+        return poses
+    odom = KissOdometry(cfg)
+    odom.poses = list(poses)
+    if done:
+        tail = list(range(max(0, done - 5), done))
+        odom.restore([sequence.frame(i) for i in tail], poses[tail])
+        if progress:
+            progress(done)
+    for i in range(done, n):
+        odom.register(sequence.frame(i))
+        if progress:
+            progress(1)
+        if cache is not None and (i + 1) % save_every == 0:
+            cache.save(odom.poses)
+    result = np.asarray(odom.poses)
+    if cache is not None:
+        cache.save(result)
+    return result

@@ -1,0 +1,130 @@
+"""KITTI-layout reading, and one clear error naming the file for each kind of bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from regrace_slam.errors import InputError
+from regrace_slam.io.folder import FolderSequence, open_sequence
+from regrace_slam.io.kitti import InputWarning, KittiSequence, camera_poses_from_velo, read_calib
+from tests.conftest import make_kitti_sequence, write_synthetic_sequence
+
+
+@pytest.fixture
+def seq(tmp_path):
+    return write_synthetic_sequence(tmp_path / "sequences" / "00")
+
+
+def test_reads_points_labels_times_and_poses(seq):
+    s = KittiSequence(seq)
+    assert len(s) == 3 and s.has_labels
+    f = s.frame(1)
+    assert f.points.shape == (2000, 3) and f.semantic.shape == (2000,) and f.instance.shape == (2000,)
+    raw = np.fromfile(seq / "velodyne" / "000001.bin", dtype=np.float32).reshape(-1, 4)
+    np.testing.assert_array_equal(f.points, raw[:, :3])
+    assert set(np.unique(f.semantic)) <= {10, 40, 50, 70} and np.all(f.instance == 7)
+    assert f.timestamp == pytest.approx(0.1)
+    np.testing.assert_allclose(s.gt_poses[2][:3, 3], [2, 0, 0])
+
+
+def test_ground_truth_is_converted_to_the_lidar_frame(tmp_path, kitti_dir):
+    s = KittiSequence(make_kitti_sequence(tmp_path, [0, 1, 94], kitti_dir))
+    tr = read_calib(kitti_dir / "calib" / "00.txt")
+    cam = np.loadtxt(kitti_dir / "poses" / "00.txt")[[0, 1, 94]].reshape(-1, 3, 4)
+    np.testing.assert_allclose(camera_poses_from_velo(s.gt_poses, tr)[:, :3], cam, atol=1e-9)
+    # Frame 94 is about 40 m down the road; the LiDAR x axis points forward.
+    assert np.linalg.norm(s.gt_poses[2][:3, 3]) > 30
+    assert s.frame(2).frame_id == 94 and s.frame(2).points.shape[0] > 100_000
+
+
+def test_labels_none_and_auto(seq):
+    assert KittiSequence(seq, labels="none").frame(0).semantic is None
+    (seq / "labels" / "000000.label").unlink()
+    for f in (seq / "labels").iterdir():
+        f.unlink()
+    (seq / "labels").rmdir()
+    assert not KittiSequence(seq).has_labels
+    with pytest.raises(InputError, match="labels=gt"):
+        KittiSequence(seq, labels="gt")
+
+
+def _error(fn, *args, **kw) -> str:
+    with pytest.raises(InputError) as info:
+        fn(*args, **kw)
+    return str(info.value)
+
+
+def test_bin_size_not_a_multiple_of_16(seq):
+    with open(seq / "velodyne" / "000001.bin", "ab") as fh:
+        fh.write(b"\0" * 5)
+    msg = _error(KittiSequence(seq).frame, 1)
+    assert "000001.bin" in msg and "multiple of 16" in msg
+
+
+def test_label_count_differs_from_points(seq):
+    np.zeros(10, np.uint32).tofile(seq / "labels" / "000002.label")
+    msg = _error(KittiSequence(seq).frame, 2)
+    assert "000002.label" in msg and "10 labels for 2000 points" in msg
+
+
+@pytest.mark.parametrize("content", [None, "P0: 1 2 3\n", "Tr: 1 2 3\n", "Tr: " + "x " * 12 + "\n"])
+def test_missing_or_malformed_calib(seq, content):
+    if content is None:
+        (seq / "calib.txt").unlink()
+    else:
+        (seq / "calib.txt").write_text(content)
+    assert "calib.txt" in _error(KittiSequence, seq)
+
+
+@pytest.mark.parametrize("content", [None, "0.0\nabc\n", "0.0\n"])
+def test_missing_malformed_or_short_times(seq, content):
+    if content is None:
+        (seq / "times.txt").unlink()
+    else:
+        (seq / "times.txt").write_text(content)
+    assert "times.txt" in _error(KittiSequence, seq)
+
+
+def test_malformed_poses(seq):
+    (seq / "poses.txt").write_text("1 2 3\n")
+    msg = _error(KittiSequence, seq)
+    assert "poses.txt" in msg and "12 numbers" in msg
+
+
+def test_fewer_poses_than_scans(seq):
+    np.savetxt(seq / "poses.txt", np.tile(np.eye(4)[:3].ravel(), (2, 1)))
+    msg = _error(KittiSequence, seq)
+    assert "poses.txt" in msg and "2 poses for 3 scans" in msg
+
+
+def test_non_finite_points_are_dropped_with_a_warning(seq):
+    pts = np.fromfile(seq / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    pts[5, 0] = np.nan
+    pts[9, 2] = np.inf
+    pts.tofile(seq / "velodyne" / "000000.bin")
+    with pytest.warns(InputWarning, match="dropped 2 points"):
+        f = KittiSequence(seq).frame(0)
+    assert f.points.shape == (1998, 3) and f.semantic.shape == (1998,) and np.isfinite(f.points).all()
+
+
+def test_empty_scan(seq):
+    (seq / "velodyne" / "000000.bin").write_bytes(b"")
+    (seq / "labels" / "000000.label").write_bytes(b"")
+    assert "empty scan" in _error(KittiSequence(seq).frame, 0)
+
+
+def test_empty_or_missing_sequence_folder(tmp_path):
+    assert "does not exist" in _error(KittiSequence, tmp_path / "nope")
+    assert "does not exist" in _error(open_sequence, tmp_path / "nope")
+    (tmp_path / "empty" / "velodyne").mkdir(parents=True)
+    assert "no .bin scans" in _error(KittiSequence, tmp_path / "empty")
+    (tmp_path / "plain").mkdir()
+    assert "no point-cloud scans" in _error(open_sequence, tmp_path / "plain")
+
+
+def test_plain_folder_of_scans(kitti_dir):
+    s = open_sequence(kitti_dir / "real" / "00" / "velodyne")
+    assert isinstance(s, FolderSequence) and len(s) == 11 and s.gt_poses is None
+    assert s.frame(0).points.shape[0] > 100_000
+    assert s.times[3] == pytest.approx(0.3)

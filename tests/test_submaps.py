@@ -1,0 +1,100 @@
+"""Submaps: distance windows, middle-scan frame, 0.1 m voxels with averaged class probabilities."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from regrace_slam.config import SubmapConfig
+from regrace_slam.io.kitti import Frame, KittiSequence
+from regrace_slam.io.pointcloud import read_ply, write_ply
+from regrace_slam.semantics import LEARNING_CLASSES
+from regrace_slam.submaps import SubmapBuilder, submap_from_frames, voxelize
+from tests.conftest import make_kitti_sequence
+
+
+def test_real_submap_is_voxelized_in_the_middle_scan_frame(tmp_path, kitti_dir, kitti00_velo_poses):
+    seq = KittiSequence(make_kitti_sequence(tmp_path / "data", [0, 1, 2, 3, 4, 5], kitti_dir))
+    frames = [seq.frame(i) for i in range(6)]
+    submap = submap_from_frames(frames, seq.gt_poses)
+    assert submap.anchor_scan == 3
+    np.testing.assert_allclose(submap.pose, kitti00_velo_poses[3])
+    write_ply(tmp_path / "submap.ply", submap.points)
+    points, _ = read_ply(tmp_path / "submap.ply")
+    assert points.shape == submap.points.shape
+
+    # 0.1 m voxels: one point per cell, neighbours about 0.1 m apart.
+    cells = np.floor(points / 0.1).astype(np.int64)
+    # (float32 rounding can put a handful of means exactly on a cell boundary)
+    assert np.unique(cells, axis=0).shape[0] >= 0.9999 * points.shape[0]
+    nn = cKDTree(points).query(points, k=2)[0][:, 1]
+    assert 0.07 < np.median(nn) < 0.13
+
+    # The middle scan's own points lie on the submap as they are; scan 0's only once moved.
+    tree = cKDTree(points)
+    assert np.median(tree.query(frames[3].points[::10])[0]) < 0.06
+    assert np.median(tree.query(frames[0].points[::10])[0]) > 0.2
+    rel = np.linalg.inv(submap.pose) @ seq.gt_poses[0]
+    moved = frames[0].points @ rel[:3, :3].T + rel[:3, 3]
+    assert np.median(tree.query(moved[::10])[0]) < 0.06
+
+
+def test_voxel_probabilities_are_averaged():
+    points = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.03, 0.01, 0.02], [0.55, 0.05, 0.05]])
+    classes = np.array([1, 1, 9, 9])
+    centres, probs = voxelize(points, classes, None, 0.1)
+    order = np.argsort(centres[:, 0])
+    centres, probs = centres[order], probs[order]
+    np.testing.assert_allclose(centres[0], points[:3].mean(axis=0), atol=1e-6)
+    assert probs[0, 1] == pytest.approx(2 / 3) and probs[0, 9] == pytest.approx(1 / 3)
+    assert probs[1, 9] == 1.0
+    soft = np.full((4, len(LEARNING_CLASSES)), 0.05, np.float32)
+    _, p2 = voxelize(points, None, soft, 0.1)
+    np.testing.assert_allclose(p2.sum(axis=1), 1.0, rtol=1e-5)
+
+
+def _frame(i: int, n: int = 50) -> Frame:
+    rng = np.random.default_rng(i)
+    return Frame(
+        index=i,
+        frame_id=i,
+        points=rng.normal(0, 5, (n, 3)),
+        intensity=np.zeros(n, np.float32),
+        semantic=np.full(n, 50, np.uint16),
+        timestamp=0.1 * i,
+    )
+
+
+def _straight(i: int, step: float = 1.0) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = step * i
+    return T
+
+
+def _stream(cfg: SubmapConfig, n: int = 60):
+    builder = SubmapBuilder(cfg)
+    submaps, buffered = [], []
+    for i in range(n):
+        submaps += builder.add(_frame(i), _straight(i))
+        buffered.append(len(builder._scans))
+    submaps += builder.finish()
+    return submaps, buffered
+
+
+def test_windows_stride_and_anchor():
+    submaps, buffered = _stream(SubmapConfig(window_m=20.0, stride_m=5.0))
+    first = submaps[0]
+    np.testing.assert_array_equal(first.scan_ids, np.arange(0, 21))  # scan 21 is 21 m away: closes it
+    assert first.anchor_scan == 10 and first.timestamp == pytest.approx(1.0)
+    np.testing.assert_allclose(first.pose, _straight(10))
+    starts = [int(s.scan_ids[0]) for s in submaps]
+    assert starts[:8] == [0, 5, 10, 15, 20, 25, 30, 35]
+    assert [s.id for s in submaps] == list(range(len(submaps)))
+    assert max(buffered) <= 27  # only the scans of open windows are held
+
+
+def test_one_submap_per_scan():
+    submaps, _ = _stream(SubmapConfig(window_m=20.0, stride_m=0.0), n=40)
+    starts = [int(s.scan_ids[0]) for s in submaps]
+    assert starts[:19] == list(range(19))
