@@ -34,10 +34,11 @@ def test_real_submap_is_voxelized_in_the_middle_scan_frame(tmp_path, kitti_dir, 
     # The middle scan's own points lie on the submap as they are; scan 0's only once moved.
     tree = cKDTree(points)
     assert np.median(tree.query(frames[3].points[::10])[0]) < 0.06
-    assert np.median(tree.query(frames[0].points[::10])[0]) > 0.2
+    unmoved = np.mean(tree.query(frames[0].points[::10])[0])
     rel = np.linalg.inv(submap.pose) @ seq.gt_poses[0]
     moved = frames[0].points @ rel[:3, :3].T + rel[:3, 3]
     assert np.median(tree.query(moved[::10])[0]) < 0.06
+    assert unmoved > 5 * np.mean(tree.query(moved[::10])[0])
 
 
 def test_voxel_probabilities_are_averaged():
