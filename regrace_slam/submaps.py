@@ -33,6 +33,62 @@ class Submap:
         return self.pose[:3, 3]
 
 
+def voxel_means(
+    points: np.ndarray, weights: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Aggregate weighted points into ``voxel``-sized cells with one sort.
+
+    Returns the weighted mean position (V, 3), the total weight (V,) and, for every input point, the
+    index of its voxel (N,)."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    if keys.max() >= 1 << 21:
+        raise ValueError("submap spans more than 2^21 voxels along an axis")
+    packed = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+    order = np.argsort(packed)
+    sorted_keys = packed[order]
+    new_voxel = np.empty(len(packed), dtype=bool)
+    new_voxel[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new_voxel[1:])
+    starts = np.flatnonzero(new_voxel)
+    inverse = np.empty(len(packed), dtype=np.int64)
+    inverse[order] = np.cumsum(new_voxel) - 1
+    n_vox = starts.shape[0]
+    w = np.asarray(weights, dtype=np.float64)
+    counts = np.bincount(inverse, w, n_vox)
+    centres = np.stack([np.bincount(inverse, points[:, j] * w, n_vox) for j in range(3)], axis=1)
+    return centres / counts[:, None], counts, inverse
+
+
+@dataclass
+class ClassVotes:
+    """Sparse class evidence: ``weight`` of class ``cls`` (learning index) in row ``row``."""
+
+    row: np.ndarray  # (E,) int64
+    cls: np.ndarray  # (E,) int64
+    weight: np.ndarray  # (E,) float32
+
+    @staticmethod
+    def from_frame(frame: Frame) -> ClassVotes:
+        n = len(frame.points)
+        if frame.probabilities is not None:
+            row, cls = np.nonzero(frame.probabilities > 0)
+            return ClassVotes(row, cls, frame.probabilities[row, cls].astype(np.float32))
+        raw = frame.semantic if frame.semantic is not None else np.zeros(n, np.uint16)
+        return ClassVotes(np.arange(n), raw_to_index(raw), np.ones(n, np.float32))
+
+    def pooled(self, inverse: np.ndarray, n_rows: int) -> ClassVotes:
+        """Votes summed per (new row, class), rows mapped through ``inverse``."""
+        flat = np.bincount(inverse[self.row] * NUM_CLASSES + self.cls, self.weight, n_rows * NUM_CLASSES)
+        nz = np.flatnonzero(flat)
+        return ClassVotes(nz // NUM_CLASSES, nz % NUM_CLASSES, flat[nz].astype(np.float32))
+
+    def dense(self, n_rows: int) -> np.ndarray:
+        out = np.zeros((n_rows, NUM_CLASSES), dtype=np.float32)
+        out[self.row, self.cls] = self.weight
+        return out
+
+
 def voxelize(
     points: np.ndarray, classes: np.ndarray | None, probabilities: np.ndarray | None, voxel: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -40,30 +96,25 @@ def voxelize(
 
     Probabilities come either as hard class indices ``classes`` (averaged as one-hot vectors) or as
     rows of ``probabilities``; returns (V, 3) float32 positions and (V, NUM_CLASSES) float32."""
-    keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    if keys.max() >= 1 << 21:
-        raise ValueError("submap spans more than 2^21 voxels along an axis")
-    packed = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
-    _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
-    n_vox = counts.shape[0]
-    centres = np.stack([np.bincount(inverse, points[:, j], n_vox) for j in range(3)], axis=1)
-    centres /= counts[:, None]
     if probabilities is not None:
-        probs = np.zeros((n_vox, NUM_CLASSES), dtype=np.float64)
-        np.add.at(probs, inverse, probabilities)
+        row, cls = np.nonzero(probabilities > 0)
+        votes = ClassVotes(row, cls, probabilities[row, cls].astype(np.float32))
     else:
-        probs = np.bincount(inverse * NUM_CLASSES + classes, minlength=n_vox * NUM_CLASSES)
-        probs = probs.reshape(n_vox, NUM_CLASSES).astype(np.float64)
-    probs /= counts[:, None]
-    return centres.astype(np.float32), probs.astype(np.float32)
+        votes = ClassVotes(
+            np.arange(len(points)), np.asarray(classes, np.int64), np.ones(len(points), np.float32)
+        )
+    centres, counts, inverse = voxel_means(points, np.ones(len(points)), voxel)
+    probs = votes.pooled(inverse, len(counts)).dense(len(counts)) / counts[:, None].astype(np.float32)
+    return centres.astype(np.float32), probs
 
 
 @dataclass
 class _BufferedScan:
-    points: np.ndarray  # (N, 3) float32, scan frame
-    classes: np.ndarray | None  # (N,) uint8 learning-class index (hard labels)
-    probabilities: np.ndarray | None  # (N, C) float16
+    """A scan pre-aggregated into voxels of its own frame: halves what each window fuses again."""
+
+    centres: np.ndarray  # (V, 3) float32 mean point of each voxel, scan frame
+    counts: np.ndarray  # (V,) float32 points per voxel
+    votes: ClassVotes  # summed class probabilities per voxel
     pose: np.ndarray  # T_world_scan
     timestamp: float
 
@@ -92,7 +143,7 @@ class SubmapBuilder:
     def add(self, frame: Frame, pose: np.ndarray) -> list[Submap]:
         """Buffer one scan (its pose T_world_scan); return the submaps this scan closed."""
         i = frame.index
-        self._scans[i] = _buffer(frame, pose)
+        self._scans[i] = _buffer(frame, pose, self.cfg.voxel_m)
         position = pose[:3, 3]
         closed = []
         still_open = []
@@ -140,46 +191,45 @@ class SubmapBuilder:
         return submap
 
 
-def _buffer(frame: Frame, pose: np.ndarray) -> _BufferedScan:
-    classes = probs = None
-    if frame.probabilities is not None:
-        probs = frame.probabilities.astype(np.float16)
-    else:
-        raw = frame.semantic if frame.semantic is not None else np.zeros(len(frame.points), np.uint16)
-        classes = raw_to_index(raw).astype(np.uint8)
+def _buffer(frame: Frame, pose: np.ndarray, voxel_m: float) -> _BufferedScan:
+    centres, counts, inverse = voxel_means(frame.points, np.ones(len(frame.points)), voxel_m)
+    votes = ClassVotes.from_frame(frame).pooled(inverse, len(counts))
     return _BufferedScan(
-        frame.points.astype(np.float32), classes, probs, np.asarray(pose, float), frame.timestamp
+        centres.astype(np.float32), counts.astype(np.float32), votes, np.asarray(pose, float), frame.timestamp
     )
 
 
 def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[_BufferedScan], voxel_m: float) -> Submap:
-    """One submap from consecutive scans, in the frame of the middle one."""
+    """One submap from consecutive scans, in the frame of the middle one.
+
+    Each scan arrives pre-aggregated into voxels of its own frame; its voxel means, weighted by their
+    point counts, are moved into the anchor frame and aggregated again, so a submap voxel's position
+    and probabilities are the means over the points that fell in it (to within the pre-aggregation)."""
     mid = len(scans) // 2
     anchor_pose = scans[mid].pose
     inv_anchor = np.linalg.inv(anchor_pose)
-    use_probs = any(s.probabilities is not None for s in scans)
-    clouds, labels = [], []
+    clouds, rows, offset = [], [], 0
     for s in scans:  # one vectorized transform per scan
         rel = inv_anchor @ s.pose
-        clouds.append(s.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3])
-        if use_probs:
-            labels.append(s.probabilities if s.probabilities is not None else one_hot_index(s.classes))
-        else:
-            labels.append(s.classes)
-    labels = np.concatenate(labels)
-    centres, probabilities = voxelize(
-        np.concatenate(clouds),
-        None if use_probs else labels.astype(np.int64),
-        labels.astype(np.float32) if use_probs else None,
-        voxel_m,
+        clouds.append(s.centres.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3])
+        rows.append(s.votes.row + offset)
+        offset += len(s.centres)
+    votes = ClassVotes(
+        np.concatenate(rows),
+        np.concatenate([s.votes.cls for s in scans]),
+        np.concatenate([s.votes.weight for s in scans]),
     )
+    centres, counts, inverse = voxel_means(
+        np.concatenate(clouds), np.concatenate([s.counts for s in scans]), voxel_m
+    )
+    probabilities = votes.pooled(inverse, len(counts)).dense(len(counts)) / counts[:, None].astype(np.float32)
     return Submap(
         id=submap_id,
         scan_ids=np.asarray(scan_ids, dtype=np.int64),
         anchor_scan=int(scan_ids[mid]),
         pose=anchor_pose.copy(),
         timestamp=scans[mid].timestamp,
-        points=centres,
+        points=centres.astype(np.float32),
         probabilities=probabilities,
         labels=index_to_raw(probabilities.argmax(axis=1)),
     )
@@ -191,14 +241,8 @@ def submap_from_frames(
     """A submap from an explicit list of consecutive scans and their poses (T_world_scan)."""
     if not frames:
         raise ValueError("a submap needs at least one scan")
-    scans = [_buffer(f, p) for f, p in zip(frames, poses)]
+    scans = [_buffer(f, p, voxel_m) for f, p in zip(frames, poses)]
     return fuse_scans(submap_id, np.array([f.index for f in frames]), scans, voxel_m)
-
-
-def one_hot_index(classes: np.ndarray) -> np.ndarray:
-    out = np.zeros((classes.shape[0], NUM_CLASSES), dtype=np.float32)
-    out[np.arange(classes.shape[0]), classes] = 1.0
-    return out
 
 
 def build_submaps(sequence, poses: np.ndarray, cfg: SubmapConfig, progress=None):
