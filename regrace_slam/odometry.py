@@ -49,20 +49,24 @@ class KissOdometry:
         self.poses.append(pose)
         return pose
 
-    def restore(self, frames: list[Frame], poses: np.ndarray) -> None:
-        """Continue after a cached prefix: rebuild the local map from the last frames at their poses.
+    def replay(self, frame: Frame, pose: np.ndarray, timestamps: np.ndarray | None = None) -> None:
+        """Advance the state as ``register`` would have, but with a known (cached) pose and no ICP.
 
-        ``frames``/``poses`` are the last few scans of the prefix (oldest first); all earlier cached
-        poses are appended by the caller through ``self.poses``."""
-        for frame, pose in zip(frames, poses):
-            _, downsampled = self._icp.voxelize(
-                self._icp.preprocessor.preprocess(
-                    np.ascontiguousarray(frame.points, dtype=np.float64), np.array([]), np.eye(4)
-                )
-            )
-            self._icp.local_map.update(downsampled, pose)
-        self._icp.last_pose = poses[-1].copy()
-        self._icp.last_delta = np.linalg.inv(poses[-2]) @ poses[-1] if len(poses) > 1 else np.eye(4)
+        KISS-ICP's state after a scan (local map, adaptive threshold, constant-velocity model)
+        depends only on the scans and the poses found for them, so replaying a cached prefix puts
+        the odometry exactly where the interrupted run was."""
+        icp = self._icp
+        stamps = np.asarray([] if timestamps is None else timestamps, dtype=np.float64)
+        points = icp.preprocessor.preprocess(
+            np.ascontiguousarray(frame.points, dtype=np.float64), stamps, icp.last_delta
+        )
+        _, downsampled = icp.voxelize(points)
+        pose = np.asarray(pose, dtype=np.float64)
+        icp.adaptive_threshold.update_model_deviation(np.linalg.inv(icp.last_pose @ icp.last_delta) @ pose)
+        icp.local_map.update(downsampled, pose)
+        icp.last_delta = np.linalg.inv(icp.last_pose) @ pose
+        icp.last_pose = pose.copy()
+        self.poses.append(pose.copy())
 
 
 def odometry_fingerprint(cfg: OdometryConfig, sequence_root: Path, n_scans: int) -> str:
@@ -106,28 +110,25 @@ def run_odometry(
     ``progress``: optional callable advanced once per scan."""
     n = len(sequence)
     cache = None
-    poses = np.zeros((0, 4, 4))
+    cached = np.zeros((0, 4, 4))
     if cache_dir is not None:
         cache = OdometryCache(cache_dir, odometry_fingerprint(cfg, sequence.root, n))
-        poses = cache.load()[:n]
-    done = poses.shape[0]
-    if done == n:
+        cached = cache.load()[:n]
+    if cached.shape[0] == n:
         if progress:
             progress(n)
-        return poses
+        return cached
     odom = KissOdometry(cfg)
-    odom.poses = list(poses)
-    if done:
-        tail = list(range(max(0, done - 5), done))
-        odom.restore([sequence.frame(i) for i in tail], poses[tail])
-        if progress:
-            progress(done)
-    for i in range(done, n):
-        odom.register(sequence.frame(i))
+    for i in range(n):
+        frame = sequence.frame(i)
+        if i < cached.shape[0]:
+            odom.replay(frame, cached[i])
+        else:
+            odom.register(frame)
+            if cache is not None and (i + 1) % save_every == 0:
+                cache.save(odom.poses)
         if progress:
             progress(1)
-        if cache is not None and (i + 1) % save_every == 0:
-            cache.save(odom.poses)
     result = np.asarray(odom.poses)
     if cache is not None:
         cache.save(result)

@@ -53,4 +53,5 @@ def test_resumes_from_a_cached_prefix(tmp_path, kitti_dir):
     cache.save(full[:4])
     resumed = run_odometry(seq, cfg, cache_dir=tmp_path / "run")
     np.testing.assert_array_equal(resumed[:4], full[:4])
-    assert np.abs(resumed[4:, :3, 3] - full[4:, :3, 3]).max() < 0.05
+    # Replaying the cached prefix restores KISS-ICP's state: the continuation is the same run.
+    np.testing.assert_allclose(resumed[4:], full[4:], atol=1e-6)

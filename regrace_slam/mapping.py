@@ -1,0 +1,81 @@
+"""Offline maps: every scan fused with its (optimized) pose into one voxel-downsampled cloud."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from regrace_slam.io.pointcloud import write_ply
+from regrace_slam.semantics import colours
+
+
+def _first_per_voxel(keys: np.ndarray) -> np.ndarray:
+    _, first = np.unique(keys, return_index=True)
+    return first
+
+
+def _pack(points: np.ndarray, voxel: float) -> np.ndarray:
+    k = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+
+
+def fuse_map(
+    sequence,
+    poses: np.ndarray,
+    voxel_m: float = 0.25,
+    chunk: int = 25,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) world points, one per ``voxel_m`` cell, and their (M,) raw semantic labels.
+
+    Streams the scans; within each cell the first point seen is kept."""
+    kept_keys = np.zeros(0, np.int64)
+    kept_points = np.zeros((0, 3), np.float32)
+    kept_labels = np.zeros(0, np.uint16)
+    batch_keys, batch_points, batch_labels = [], [], []
+
+    def merge():
+        nonlocal kept_keys, kept_points, kept_labels
+        keys = np.concatenate([kept_keys, *batch_keys])
+        first = _first_per_voxel(keys)
+        kept_keys = keys[first]
+        kept_points = np.concatenate([kept_points, *batch_points])[first]
+        kept_labels = np.concatenate([kept_labels, *batch_labels])[first]
+        batch_keys.clear(), batch_points.clear(), batch_labels.clear()
+
+    for i in range(len(sequence)):
+        frame = sequence.frame(i)
+        world = frame.points @ poses[i][:3, :3].T + poses[i][:3, 3]
+        keys = _pack(world, voxel_m)
+        first = _first_per_voxel(keys)
+        batch_keys.append(keys[first])
+        batch_points.append(world[first].astype(np.float32))
+        labels = frame.semantic if frame.semantic is not None else np.zeros(len(world), np.uint16)
+        batch_labels.append(labels[first])
+        if len(batch_keys) >= chunk:
+            merge()
+        if progress:
+            progress(1)
+    if batch_keys:
+        merge()
+    return kept_points, kept_labels
+
+
+def map_colours(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Semantic colours; a height ramp when the sequence had no labels."""
+    if np.any(labels):
+        return colours(labels)
+    import matplotlib
+
+    z = points[:, 2]
+    lo, hi = np.percentile(z, [2, 98]) if len(z) else (0.0, 1.0)
+    return matplotlib.colormaps["viridis"](np.clip((z - lo) / max(hi - lo, 1e-6), 0, 1))[:, :3]
+
+
+def write_map(path: str | Path, sequence, poses: np.ndarray, voxel_m: float = 0.25, progress=None) -> int:
+    """Fuse the map and write it as a coloured PLY (atomically); returns the number of points."""
+    points, labels = fuse_map(sequence, poses, voxel_m, progress=progress)
+    write_ply(path, points, map_colours(points, labels))
+    return int(points.shape[0])
