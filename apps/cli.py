@@ -25,7 +25,10 @@ def _root() -> None:
     """LiDAR SLAM with REGRACE loop closures on KITTI-format sequences."""
 
 
-COMMAND_MODULES = ("apps.config_cmd",)
+COMMAND_MODULES = (
+    "apps.config_cmd",
+    "apps.run",
+)
 
 for _module in COMMAND_MODULES:
     importlib.import_module(_module).register(app)

@@ -30,7 +30,7 @@ def fuse_map(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3) world points, one per ``voxel_m`` cell, and their (M,) raw semantic labels.
 
-    Streams the scans; within each cell the first point seen is kept."""
+    Streams the first ``len(poses)`` scans; within each cell the first point seen is kept."""
     kept_keys = np.zeros(0, np.int64)
     kept_points = np.zeros((0, 3), np.float32)
     kept_labels = np.zeros(0, np.uint16)
@@ -45,7 +45,7 @@ def fuse_map(
         kept_labels = np.concatenate([kept_labels, *batch_labels])[first]
         batch_keys.clear(), batch_points.clear(), batch_labels.clear()
 
-    for i in range(len(sequence)):
+    for i in range(poses.shape[0]):
         frame = sequence.frame(i)
         world = frame.points @ poses[i][:3, :3].T + poses[i][:3, 3]
         keys = _pack(world, voxel_m)

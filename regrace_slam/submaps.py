@@ -142,6 +142,10 @@ class SubmapBuilder:
 
     def add(self, frame: Frame, pose: np.ndarray) -> list[Submap]:
         """Buffer one scan (its pose T_world_scan); return the submaps this scan closed."""
+        return [p.build() for p in self.add_pending(frame, pose)]
+
+    def add_pending(self, frame: Frame, pose: np.ndarray) -> list[PendingSubmap]:
+        """Like ``add``, but the closed windows are returned unfused, to be built elsewhere."""
         i = frame.index
         self._scans[i] = _buffer(frame, pose, self.cfg.voxel_m)
         position = pose[:3, 3]
@@ -159,20 +163,23 @@ class SubmapBuilder:
         if self._starts_window(i, position):
             self._open.append(_Window(i, i))
             self._last_start = i
-        submaps = [self._build(w) for w in closed]
+        pending = [self._pending(w) for w in closed]
         self._prune()
-        return submaps
+        return pending
 
     def finish(self) -> list[Submap]:
+        return [p.build() for p in self.finish_pending()]
+
+    def finish_pending(self) -> list[PendingSubmap]:
         """Close the windows still open at the end of the sequence that span at least half a window."""
-        submaps = []
+        pending = []
         for w in self._open:
             extent = np.linalg.norm(self._scans[w.end].pose[:3, 3] - self._scans[w.start].pose[:3, 3])
             if extent >= 0.5 * self.cfg.window_m:
-                submaps.append(self._build(w))
+                pending.append(self._pending(w))
         self._open = []
         self._scans.clear()
-        return submaps
+        return pending
 
     def _starts_window(self, i: int, position: np.ndarray) -> bool:
         if self._last_start is None or self.cfg.stride_m == 0:
@@ -184,11 +191,36 @@ class SubmapBuilder:
         for i in [k for k in self._scans if k < keep_from]:
             del self._scans[i]
 
-    def _build(self, w: _Window) -> Submap:
+    def _pending(self, w: _Window) -> PendingSubmap:
         scan_ids = np.arange(w.start, w.end + 1)
-        submap = fuse_scans(self._next_id, scan_ids, [self._scans[i] for i in scan_ids], self.cfg.voxel_m)
+        pending = PendingSubmap(self._next_id, scan_ids, [self._scans[i] for i in scan_ids], self.cfg.voxel_m)
         self._next_id += 1
-        return submap
+        return pending
+
+
+@dataclass
+class PendingSubmap:
+    """A closed window whose scans are not fused yet (fusing is the expensive part)."""
+
+    id: int
+    scan_ids: np.ndarray
+    scans: list[_BufferedScan]
+    voxel_m: float
+
+    @property
+    def anchor_scan(self) -> int:
+        return int(self.scan_ids[len(self.scan_ids) // 2])
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.scans[len(self.scans) // 2].pose
+
+    @property
+    def timestamp(self) -> float:
+        return self.scans[len(self.scans) // 2].timestamp
+
+    def build(self) -> Submap:
+        return fuse_scans(self.id, self.scan_ids, self.scans, self.voxel_m)
 
 
 def _buffer(frame: Frame, pose: np.ndarray, voxel_m: float) -> _BufferedScan:

@@ -1,0 +1,199 @@
+"""``regrace-slam run``, ``demo`` and ``map``: full SLAM on a sequence, the embedded demo, and
+rebuilding a finished run's map."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from regrace_slam.errors import InputError
+
+console = Console()
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+def metrics_table(metrics: dict) -> Table:
+    table = Table(
+        title=f"sequence {metrics['sequence']}: {metrics['scans']} scans, {metrics['submaps']} submaps"
+    )
+    table.add_column("")
+    table.add_column("odometry", justify="right")
+    table.add_column("SLAM", justify="right")
+
+    def fmt(v, spec=".3f"):
+        return "n/a" if v is None else format(v, spec)
+
+    for key, label in (
+        ("ate_rmse_m", "ATE RMSE [m]"),
+        ("kitti_t_err_pct", "KITTI t_err [%]"),
+        ("kitti_r_err_deg_100m", "KITTI r_err [deg/100 m]"),
+    ):
+        table.add_row(label, fmt(metrics["odometry"][key]), fmt(metrics["slam"][key]))
+    loops = metrics["loops"]
+    table.add_row(
+        "loops accepted / true / false / removed",
+        "",
+        f"{loops['accepted']} / {fmt(loops['true'], 'd')} / {fmt(loops['false'], 'd')} / {loops['removed']}",
+    )
+    t = metrics["timing_ms"]
+    scans_per_s = metrics["scans"] / max(metrics["wall_s"], 1e-9)
+    table.add_row("wall time [s] (scans/s)", "", f"{metrics['wall_s']:.1f} ({scans_per_s:.1f})")
+    table.add_row(
+        "odometry / submap [ms per scan]", "", f"{t['odometry_per_scan']:.1f} / {t['submap_per_scan']:.1f}"
+    )
+    table.add_row(
+        "descriptor / re-rank / back-end [ms per submap]",
+        "",
+        f"{t['descriptor_per_submap']:.1f} / {t['rerank_per_submap']:.1f} / {t['backend_per_submap']:.1f}",
+    )
+    table.add_row("registration [ms per loop]", "", f"{t['registration_per_loop']:.1f}")
+    table.add_row("peak RSS [MB]", "", f"{metrics['peak_rss_mb']:.0f}")
+    return table
+
+
+def run_slam(
+    sequence_dir: Path,
+    out: Path,
+    config_file: Path | None,
+    weights: Path | None,
+    labels: str | None,
+    max_scans: int | None,
+    resume: bool,
+    write_map: bool = True,
+) -> dict:
+    from regrace_slam.config import load_config
+    from regrace_slam.io.folder import open_sequence
+    from regrace_slam.outputs import write_outputs
+    from regrace_slam.pipeline import SlamPipeline
+
+    cfg = load_config(config_file)
+    if labels is not None:
+        cfg.input.labels = labels
+    if weights is not None:
+        if not weights.is_file():
+            raise InputError(weights, "weights file not found")
+        cfg.model.weights = str(weights)
+    sequence = open_sequence(sequence_dir, cfg.input.labels, cfg.input.predicted_dir)
+    n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
+    mode = "labels" if sequence.has_labels and cfg.input.labels != "none" else "label-free objects"
+    console.print(f"[bold]regrace-slam run[/] {sequence_dir} -> {out}  ({n} scans, {mode})")
+    out.mkdir(parents=True, exist_ok=True)
+    with _progress() as progress:
+        task = progress.add_task("SLAM", total=n, rate="", info="")
+        start = time.perf_counter()
+
+        def update(state: dict) -> None:
+            rate = state["scans"] / max(time.perf_counter() - start, 1e-9)
+            progress.update(
+                task,
+                completed=state["scans"],
+                rate=f"{rate:.1f} scans/s",
+                info=f"{state['submaps']} submaps, {state['loops']} loops",
+            )
+
+        pipeline = SlamPipeline(cfg, out_dir=out, resume=resume, progress=update)
+        result = pipeline.run(sequence, max_scans=n)
+        progress.update(task, completed=n)
+        map_task = progress.add_task("map", total=n, rate="", info="") if write_map else None
+        metrics = write_outputs(
+            out,
+            result,
+            cfg,
+            sequence,
+            write_map=write_map,
+            progress=(lambda k: progress.advance(map_task, k)) if write_map else None,
+        )
+    run_info = {"sequence_dir": str(Path(sequence_dir).resolve()), "labels": cfg.input.labels, "scans": n}
+    from regrace_slam.io.atomic import atomic_write_text
+
+    atomic_write_text(out / "run.json", json.dumps(run_info, indent=2) + "\n")
+    console.print(metrics_table(metrics))
+    console.print(f"outputs in {out}")
+    return metrics
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("run")
+    def run_command(
+        sequence_dir: Path = typer.Argument(
+            ..., help="KITTI sequence folder (SEQ/velodyne/...) or a folder of scans"
+        ),
+        out: Path = typer.Option(..., "--out", "-o", help="output folder"),
+        config: Path = typer.Option(
+            None, "--config", "-c", help="YAML configuration (see 'regrace-slam config')"
+        ),
+        weights: Path = typer.Option(
+            None, "--weights", "-w", help="network weights (default: the shipped ones)"
+        ),
+        labels: str = typer.Option(
+            None, "--labels", help="gt | predicted | none (default: the sequence's own)"
+        ),
+        n: int = typer.Option(None, "-n", min=2, help="only the first N scans"),
+        resume: bool = typer.Option(False, "--resume", help="continue from the cached odometry and submaps"),
+        no_map: bool = typer.Option(False, "--no-map", help="skip writing map.ply"),
+    ) -> None:
+        """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs."""
+        if labels is not None and labels not in ("gt", "predicted", "none", "auto"):
+            raise InputError(None, f"--labels must be gt, predicted or none, not {labels!r}")
+        run_slam(sequence_dir, out, config, weights, labels, n, resume, write_map=not no_map)
+
+    @app.command("demo")
+    def demo_command(
+        out: Path = typer.Option(Path("regrace_demo"), "--out", "-o", help="demo folder"),
+        seed: int = typer.Option(0, "--seed"),
+    ) -> None:
+        """Simulate the 'town' preset and run full SLAM on it."""
+        from regrace_slam.simulation import simulate_sequence
+
+        data = out / "data"
+        seq_dir = data / "sequences" / "00"
+        if not (seq_dir / "poses.txt").is_file():
+            console.print(f"[bold]simulating[/] the 'town' preset into {data}")
+            simulate_sequence(data, route="town", seed=seed, sequence="00", progress=True)
+        run_slam(seq_dir, out / "run", None, None, None, None, resume=True)
+
+    @app.command("map")
+    def map_command(
+        run_dir: Path = typer.Argument(..., help="a finished run's output folder"),
+        voxel: float = typer.Option(0.25, "--voxel", help="map voxel size [m]"),
+    ) -> None:
+        """Rebuild map.ply of a finished run from its scans and optimized poses."""
+        from regrace_slam.io.folder import open_sequence
+        from regrace_slam.io.trajectory import read_kitti_poses
+        from regrace_slam.mapping import write_map
+
+        info_path = run_dir / "run.json"
+        if not info_path.is_file():
+            raise InputError(info_path, "not a finished run folder (run.json missing)")
+        info = json.loads(info_path.read_text())
+        poses = read_kitti_poses(run_dir / "poses_slam.txt")
+        sequence = open_sequence(info["sequence_dir"], info["labels"])
+        with _progress() as progress:
+            task = progress.add_task("map", total=poses.shape[0], rate="", info="")
+            count = write_map(
+                run_dir / "map.ply",
+                _Prefix(sequence, poses.shape[0]),
+                poses,
+                voxel,
+                progress=lambda k: progress.advance(task, k),
+            )
+        console.print(f"{run_dir / 'map.ply'}: {count} points")
+

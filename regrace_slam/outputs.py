@@ -1,0 +1,157 @@
+"""Everything a finished run writes into its folder, each file atomically, and the metrics table."""
+
+from __future__ import annotations
+
+import csv
+import json
+import resource
+from pathlib import Path
+
+import numpy as np
+
+from regrace_slam.config import Config, dump_config
+from regrace_slam.io.atomic import atomic_open, atomic_write_text
+from regrace_slam.io.kitti import camera_poses_from_velo
+from regrace_slam.io.trajectory import write_kitti_poses, write_tum_poses
+from regrace_slam.pipeline import SlamResult
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def trajectory_metrics(estimate: np.ndarray, truth: np.ndarray | None, calib: np.ndarray | None) -> dict:
+    """ATE RMSE (SE(3)-aligned) and the KITTI odometry metric; nulls without ground truth."""
+    from regrace_slam.evaluation.trajectory import ate_rmse, kitti_errors
+
+    if truth is None:
+        return {"ate_rmse_m": None, "kitti_t_err_pct": None, "kitti_r_err_deg_100m": None}
+    t_err, r_err = kitti_errors(estimate, truth, calib)
+    return {
+        "ate_rmse_m": float(ate_rmse(estimate, truth)),
+        "kitti_t_err_pct": None if not np.isfinite(t_err) else float(t_err),
+        "kitti_r_err_deg_100m": None if not np.isfinite(r_err) else float(r_err),
+    }
+
+
+def run_metrics(result: SlamResult) -> dict:
+    accepted = [lp for lp in result.loops if lp.accepted]
+    known = result.ground_truth is not None
+    return {
+        "sequence": result.sequence,
+        "scans": int(result.odometry.shape[0]),
+        "submaps": len(result.submaps),
+        "odometry": trajectory_metrics(result.odometry, result.ground_truth, result.calib),
+        "slam": trajectory_metrics(result.slam, result.ground_truth, result.calib),
+        "loops": {
+            "accepted": len(accepted),
+            "true": sum(bool(lp.is_true) for lp in accepted) if known else None,
+            "false": sum(lp.is_true is False for lp in accepted) if known else None,
+            "removed": len(result.removed_loops),
+        },
+        "timing_ms": {k: round(float(v), 3) for k, v in result.timing_ms.items()},
+        "wall_s": round(float(result.wall_s), 3),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    }
+
+
+def write_trajectories(out: Path, stem: str, times: np.ndarray, poses: np.ndarray, calib: np.ndarray | None):
+    write_kitti_poses(out / f"{stem}.txt", poses)
+    write_tum_poses(out / f"{stem}.tum", times, poses)
+    if calib is not None:
+        cam = camera_poses_from_velo(poses, calib)
+        write_kitti_poses(out / f"{stem}_camera.txt", cam)
+        write_tum_poses(out / f"{stem}_camera.tum", times, cam)
+
+
+def write_loops_csv(path: Path, result: SlamResult) -> None:
+    with atomic_open(path, "w") as fh:
+        w = csv.writer(fh)
+        w.writerow(
+            [
+                "query",
+                "candidate",
+                "score",
+                "fitness",
+                "rmse_m",
+                "rte_m",
+                "rre_deg",
+                "true",
+                "status",
+                "reason",
+            ]
+        )
+        for lp in result.loops:
+            w.writerow(
+                [
+                    lp.query,
+                    lp.candidate,
+                    f"{lp.score:.4f}",
+                    f"{lp.fitness:.4f}",
+                    f"{lp.rmse_m:.4f}",
+                    "" if lp.rte_m is None else f"{lp.rte_m:.4f}",
+                    "" if lp.rre_deg is None else f"{lp.rre_deg:.4f}",
+                    "" if lp.is_true is None else int(lp.is_true),
+                    "accepted" if lp.accepted else "rejected",
+                    lp.reason,
+                ]
+            )
+
+
+def position_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per-scan translation error after SE(3) alignment of the whole trajectory."""
+    from regrace_slam.evaluation.trajectory import umeyama_align
+
+    R, t = umeyama_align(estimate[:, :3, 3], truth[:, :3, 3])
+    aligned = estimate[:, :3, 3] @ R.T + t
+    return np.linalg.norm(aligned - truth[:, :3, 3], axis=1)
+
+
+def write_plots(out: Path, result: SlamResult) -> None:
+    from regrace_slam.plots import plot_errors, plot_trajectories
+
+    submap_pos = {s.id: p[:3, 3] for s, p in zip(result.submaps, result.submap_slam_poses)}
+    loops = [
+        (submap_pos[lp.query], submap_pos[lp.candidate], lp.is_true is not False)
+        for lp in result.loops
+        if lp.accepted
+    ]
+    gt = result.ground_truth
+    plot_trajectories(
+        out / "trajectory.png",
+        result.odometry,
+        result.slam,
+        gt,
+        loops,
+        title=f"sequence {result.sequence}: {len(loops)} loop closures",
+    )
+    if gt is not None:
+        steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+        distance = np.concatenate([[0.0], np.cumsum(steps)])
+        plot_errors(
+            out / "errors.png",
+            distance,
+            position_errors(result.odometry, gt),
+            position_errors(result.slam, gt),
+            title=f"sequence {result.sequence}",
+        )
+
+
+def write_outputs(
+    out: Path, result: SlamResult, cfg: Config, sequence=None, write_map: bool = True, progress=None
+) -> dict:
+    """Write every output file of a run; returns the metrics dictionary."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_trajectories(out, "poses_odometry", result.scan_times, result.odometry, result.calib)
+    write_trajectories(out, "poses_slam", result.scan_times, result.slam, result.calib)
+    write_loops_csv(out / "loops.csv", result)
+    result.graph.to_g2o(out / "graph.g2o")
+    atomic_write_text(out / "config.yaml", dump_config(cfg))
+    write_plots(out, result)
+    if write_map and sequence is not None:
+        from regrace_slam.mapping import write_map as fuse_and_write
+
+        fuse_and_write(out / "map.ply", sequence, result.slam, progress=progress)
+    metrics = run_metrics(result)
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    return metrics
