@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from regrace_slam.geometry import transform_points
 from regrace_slam.io.pointcloud import write_ply
 from regrace_slam.semantics import colours
 
@@ -47,7 +48,7 @@ def fuse_map(
 
     for i in range(poses.shape[0]):
         frame = sequence.frame(i)
-        world = frame.points @ poses[i][:3, :3].T + poses[i][:3, 3]
+        world = transform_points(poses[i], frame.points)
         keys = _pack(world, voxel_m)
         first = _first_per_voxel(keys)
         batch_keys.append(keys[first])

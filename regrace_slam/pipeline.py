@@ -20,6 +20,7 @@ import numpy as np
 
 from regrace_slam.backend import PoseGraph, interpolate_scan_poses
 from regrace_slam.config import Config
+from regrace_slam.geometry import rotation_angle_deg
 from regrace_slam.loops.detector import LoopDetector
 from regrace_slam.model.describe import Describer
 from regrace_slam.model.types import SubmapDescriptor
@@ -81,10 +82,6 @@ class SlamResult:
     ground_truth: np.ndarray | None
     calib: np.ndarray | None
     graph: PoseGraph
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def loop_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:

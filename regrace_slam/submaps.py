@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from regrace_slam.config import SubmapConfig
+from regrace_slam.geometry import transform_points
 from regrace_slam.io.kitti import Frame
 from regrace_slam.semantics import NUM_CLASSES, index_to_raw, raw_to_index
 
@@ -83,9 +84,15 @@ class ClassVotes:
         nz = np.flatnonzero(flat)
         return ClassVotes(nz // NUM_CLASSES, nz % NUM_CLASSES, flat[nz].astype(np.float32))
 
-    def dense(self, n_rows: int) -> np.ndarray:
+    def dense_pooled(self, inverse: np.ndarray, n_rows: int) -> np.ndarray:
+        """(n_rows, C) float32 votes summed per new row, rows mapped through ``inverse``.
+
+        One bincount per class keeps memory at the size of the output."""
+        target = inverse[self.row]
         out = np.zeros((n_rows, NUM_CLASSES), dtype=np.float32)
-        out[self.row, self.cls] = self.weight
+        for c in np.unique(self.cls):  # a loop over the (at most 20) classes, not over points
+            sel = self.cls == c
+            out[:, c] = np.bincount(target[sel], self.weight[sel], n_rows)
         return out
 
 
@@ -104,7 +111,7 @@ def voxelize(
             np.arange(len(points)), np.asarray(classes, np.int64), np.ones(len(points), np.float32)
         )
     centres, counts, inverse = voxel_means(points, np.ones(len(points)), voxel)
-    probs = votes.pooled(inverse, len(counts)).dense(len(counts)) / counts[:, None].astype(np.float32)
+    probs = votes.dense_pooled(inverse, len(counts)) / counts[:, None].astype(np.float32)
     return centres.astype(np.float32), probs
 
 
@@ -243,7 +250,7 @@ def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[_BufferedScan],
     clouds, rows, offset = [], [], 0
     for s in scans:  # one vectorized transform per scan
         rel = inv_anchor @ s.pose
-        clouds.append(s.centres.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3])
+        clouds.append(transform_points(rel, s.centres))
         rows.append(s.votes.row + offset)
         offset += len(s.centres)
     votes = ClassVotes(
@@ -254,7 +261,8 @@ def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[_BufferedScan],
     centres, counts, inverse = voxel_means(
         np.concatenate(clouds), np.concatenate([s.counts for s in scans]), voxel_m
     )
-    probabilities = votes.pooled(inverse, len(counts)).dense(len(counts)) / counts[:, None].astype(np.float32)
+    probabilities = votes.dense_pooled(inverse, len(counts))
+    probabilities /= counts[:, None].astype(np.float32)
     return Submap(
         id=submap_id,
         scan_ids=np.asarray(scan_ids, dtype=np.int64),
