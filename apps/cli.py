@@ -28,6 +28,8 @@ def _root() -> None:
 COMMAND_MODULES = (
     "apps.config_cmd",
     "apps.run",
+    "apps.evaluate",
+    "apps.simulate",
 )
 
 for _module in COMMAND_MODULES:

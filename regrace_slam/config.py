@@ -57,10 +57,20 @@ class ObjectConfig(Section):
     excluded_classes: list[int] = [0, 1, 40, 44, 48, 49, 60, 72, 70, 99]
     points_per_object: int = Field(1024, ge=8)
     normal_neighbours: int = Field(32, ge=3)
-    # Label-free mode: ground plane removal, then Euclidean clustering of the rest.
-    ground_threshold_m: float = Field(0.25, gt=0)
+    # Normals point away from the object's centre, except on flat objects (RMS thickness under
+    # normal_flat_ratio of the RMS width) and where the tangent plane passes within normal_ambiguous_m
+    # of the centre: there they point towards the submap origin (the sensor).
+    normal_ambiguous_m: float = Field(0.05, ge=0)
+    normal_flat_ratio: float = Field(0.1, ge=0)
+    # Label-free mode: ground removal (a morphological ground surface on a grid), then Euclidean
+    # clustering of the rest, every cluster one object.
+    ground_threshold_m: float = Field(0.25, gt=0, description="ground: points less than this above it")
+    ground_cell_m: float = Field(1.0, gt=0, description="grid cell of the ground surface")
+    ground_window_m: float = Field(
+        8.0, gt=0, description="objects narrower than this are removed from the ground surface"
+    )
     labelfree_eps_m: float = Field(0.5, gt=0)
-    labelfree_min_voxels: int = Field(800, ge=1)
+    labelfree_min_voxels: int = Field(800, ge=1, description="per submap; single scans need far fewer")
 
 
 class ModelConfig(Section):
@@ -85,15 +95,22 @@ class TrainingConfig(Section):
     refine_lr: float = Field(1e-5, gt=0)
     epochs: int = Field(20, ge=1)
     refine_epochs: int = Field(0, ge=0)
-    batch_pairs: int = Field(8, ge=2)
+    batch_pairs: int = Field(8, ge=2, description="(query, random positive) pairs per batch")
+    triplet_swap: bool = True
     seed: int = 0
     rotation_augmentation: bool = True
+    submap_stride_m: float = Field(
+        2.0, gt=0, description="training submaps start this often, so every submap has positives"
+    )
+    max_batches_per_epoch: int | None = Field(None, ge=1, description="None: every query once per epoch")
+    validation_batch_submaps: int = Field(16, ge=1)
 
 
 class LoopConfig(Section):
     time_exclusion_s: float = Field(30.0, ge=0)
     top_k: int = Field(20, ge=1)
-    ransac_iterations: int = Field(1000, ge=1)
+    ransac_iterations: int = Field(1000, ge=1, description="samples drawn per candidate")
+    ransac_max_models: int = Field(256, ge=1, description="samples passing the edge check solved per candidate")
     ransac_sample: int = Field(4, ge=3)
     edge_ratio: float = Field(0.8, gt=0, le=1)
     inlier_m: float = Field(1.0, gt=0)
@@ -106,6 +123,8 @@ class RegistrationConfig(Section):
     method: Literal["point_to_point", "point_to_plane"] = "point_to_plane"
     threshold_m: float = Field(0.5, gt=0)
     max_iterations: int = Field(50, ge=1)
+    source_points_per_object: int = Field(128, ge=1, description="candidate points per inlier object (ICP source)")
+    target_points_per_object: int = Field(512, ge=1, description="query points per inlier object (ICP target)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="reject: fewer source points matched than this")
     max_rmse_m: float = Field(0.3, gt=0, description="reject: a larger RMSE over the matched points")
     # Neighbouring points' errors are correlated, so the information matrix counts at most this many
@@ -118,16 +137,42 @@ class BackendConfig(Section):
     prior_sigmas: list[float] = Field([1e-3] * 6, min_length=6, max_length=6)
     # (roll, pitch, yaw in rad, x, y, z in m): GTSAM's Pose3 order, rotation first.
     odometry_sigmas: list[float] = Field([0.01, 0.01, 0.01, 0.1, 0.1, 0.1], min_length=6, max_length=6)
+    # With scaling on, odometry_sigmas hold for odometry_reference_m of travel and grow with
+    # sqrt(distance / odometry_reference_m) (random-walk drift), never below odometry_min_distance_m.
     odometry_scale_with_distance: bool = False
+    odometry_reference_m: float = Field(5.0, gt=0)
+    odometry_min_distance_m: float = Field(0.5, gt=0)
+    # Kernel on loop factors; its parameter is in whitened units (standard deviations).
     robust_kernel: Literal["none", "cauchy", "huber", "dcs", "geman_mcclure"] = "cauchy"
     kernel_parameter: float = Field(1.0, gt=0)
+    # Re-solve with GNC after each update that brought new loops and drop loops whose weight is zero.
     gnc_verification: bool = True
+    gnc_loss: Literal["gm", "tls"] = "tls"
+    gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 quantile of an inlier's cost")
+    gnc_max_iterations: int = Field(100, ge=1)
+    gnc_inner_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations per GNC step")
     relinearize_threshold: float = Field(0.01, gt=0)
+    relinearize_skip: int = Field(1, ge=1)
+    extra_iterations: int = Field(0, ge=0, description="further iSAM2 iterations after each update")
 
 
 class SimulationConfig(Section):
+    """Simulated KITTI-format sequences: a procedural city and an HDL-64E (DESIGN.md section 8)."""
+
     seed: int = 0
-    route: str = "town"
+    route: str = Field("town", description="preset route: tiny, town, kitti-like")
+    sequence: str = "00"
+    azimuth_steps: int = Field(2083, ge=64, description="columns per revolution")
+    rate_hz: float = Field(10.0, gt=0)
+    max_range_m: float = Field(120.0, gt=0)
+    min_range_m: float = Field(2.5, ge=0)
+    range_noise_m: float = Field(0.02, ge=0)
+    beam_range_bias_m: float = Field(0.01, ge=0, description="sigma of each beam's constant range offset")
+    vertical_bias_deg: float = Field(0.205, description="mean error of the calibrated beam elevations")
+    vertical_bias_spread_deg: float = Field(0.03, ge=0)
+    dropout: float = Field(0.015, ge=0, lt=1, description="random loss of returns")
+    traffic: bool = Field(True, description="oncoming moving vehicles")
+    plot: bool = Field(True, description="write a top-down PNG of the world and route")
 
 
 class Config(Section):

@@ -1,0 +1,328 @@
+"""Incremental submap pose graph over GTSAM iSAM2, with removable loop closures and GNC verification.
+
+One Pose3 node per submap keyed by the submap id; a prior on the first; odometry between-factors
+from consecutive odometry poses; loop between-factors ``T_query_candidate = inv(X_query) @ X_candidate``
+wrapped in the configured robust kernel. Factors are buffered by ``add_*`` and enter iSAM2 on
+``update()``; the factor slots iSAM2 returns are kept so a loop can be taken out again later.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from regrace_slam.backend.noise import (
+    diagonal_sigmas,
+    gaussian_from_information,
+    robust_kernel,
+    with_kernel,
+)
+from regrace_slam.config import BackendConfig
+
+
+@dataclass
+class LoopClosure:
+    """A loop constraint as added; ``weight`` is its last GNC weight (1 inlier, 0 outlier)."""
+
+    handle: int
+    query_id: int
+    candidate_id: int
+    T_query_candidate: np.ndarray  # (4, 4)
+    information: np.ndarray  # (6, 6), rotation then translation
+    weight: float = 1.0
+
+
+def _pose3(T: np.ndarray) -> gtsam.Pose3:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"a pose must be a finite 4x4 matrix, got shape {T.shape}")
+    return gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3])
+
+
+def poses_from_values(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """(keys (M,) sorted, poses (M, 4, 4)) of all Pose3 values, without a Python loop over poses."""
+    keys = np.asarray(sorted(values.keys()), dtype=np.int64)
+    rows = gtsam.utilities.extractPose3(values)
+    poses = np.tile(np.eye(4), (len(keys), 1, 1))
+    poses[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+    poses[:, :3, 3] = rows[:, 9:]
+    return keys, poses
+
+
+class PoseGraph:
+    """The back-end's pose graph. Typical use, once per submap::
+
+        graph.add_submap(submap.id, odom_pose)
+        handle = graph.add_loop(query_id, candidate_id, T_query_candidate, information)
+        removed = graph.update()          # iSAM2 step (+ GNC verification when configured)
+        poses = graph.estimate()          # {submap id: T_world_submap}
+    """
+
+    def __init__(self, cfg: BackendConfig | None = None):
+        self.cfg = cfg or BackendConfig()
+        self._kernel = robust_kernel(self.cfg.robust_kernel, self.cfg.kernel_parameter)
+        self._isam = self._new_isam()
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._pending_slots: list[tuple[str, int]] = []  # per pending factor: ("fixed", index) or ("loop", h)
+        self._pending_removals: list[int] = []
+        # Prior and odometry factors (never removed), with their iSAM2 slots once committed.
+        self._fixed: list[gtsam.NonlinearFactor] = []
+        self._fixed_slots: dict[int, int] = {}
+        self._loops: dict[int, LoopClosure] = {}  # live loops
+        self._loop_slots: dict[int, int] = {}
+        self._next_handle = 0
+        self._unverified: set[int] = set()
+        self._node_ids: list[int] = []
+        self._odom: dict[int, np.ndarray] = {}
+        self._guess: dict[int, np.ndarray] = {}  # initial value of nodes not yet committed
+        self._estimate = gtsam.Values()
+
+    # ---------------------------------------------------------------- building
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        params.relinearizeSkip = self.cfg.relinearize_skip
+        return gtsam.ISAM2(params)
+
+    def _odometry_noise(self, distance_m: float) -> gtsam.noiseModel.Base:
+        sigmas = np.asarray(self.cfg.odometry_sigmas, dtype=np.float64)
+        if self.cfg.odometry_scale_with_distance:
+            # Random-walk drift: the variance grows linearly with the distance travelled.
+            ratio = max(distance_m, self.cfg.odometry_min_distance_m) / self.cfg.odometry_reference_m
+            sigmas = sigmas * np.sqrt(ratio)
+        return diagonal_sigmas(sigmas)
+
+    def add_submap(
+        self, submap_id: int, odom_pose: np.ndarray, odometry_information: np.ndarray | None = None
+    ) -> None:
+        """A node for submap ``submap_id`` at odometry pose T_world_submap.
+
+        The first node gets the prior; each later one an odometry factor from the previous node with
+        the measured relative pose inv(odom_prev) @ odom_pose and the configured noise, or
+        ``odometry_information`` (6x6, rotation first) when given."""
+        submap_id = int(submap_id)
+        if submap_id in self._odom:
+            raise ValueError(f"submap {submap_id} is already in the pose graph")
+        pose = _pose3(odom_pose)
+        odom_pose = pose.matrix()
+        index = len(self._fixed)
+        if not self._node_ids:
+            factor = gtsam.PriorFactorPose3(submap_id, pose, diagonal_sigmas(self.cfg.prior_sigmas))
+            guess = odom_pose
+        else:
+            prev = self._node_ids[-1]
+            delta = np.linalg.inv(self._odom[prev]) @ odom_pose
+            if odometry_information is not None:
+                noise = gaussian_from_information(odometry_information)
+            else:
+                noise = self._odometry_noise(float(np.linalg.norm(delta[:3, 3])))
+            factor = gtsam.BetweenFactorPose3(prev, submap_id, _pose3(delta), noise)
+            # Start from the corrected previous pose so a new node joins the optimized map.
+            guess = self._current_pose(prev) @ delta
+        self._fixed.append(factor)
+        self._pending_factors.add(factor)
+        self._pending_slots.append(("fixed", index))
+        self._pending_values.insert(submap_id, _pose3(guess))
+        self._guess[submap_id] = guess
+        self._node_ids.append(submap_id)
+        self._odom[submap_id] = odom_pose
+
+    def add_loop(
+        self, query_id: int, candidate_id: int, T_query_candidate: np.ndarray, information: np.ndarray
+    ) -> int:
+        """A loop constraint T_query_candidate = inv(X_query) @ X_candidate with its 6x6 information
+        (rotation then translation), wrapped in the configured kernel. Returns the loop's handle."""
+        query_id, candidate_id = int(query_id), int(candidate_id)
+        for node in (query_id, candidate_id):
+            if node not in self._odom:
+                raise ValueError(f"loop refers to submap {node}, which is not in the pose graph")
+        if query_id == candidate_id:
+            raise ValueError(f"a loop needs two different submaps, got {query_id} twice")
+        T = _pose3(T_query_candidate).matrix()
+        info = np.array(information, dtype=np.float64)
+        if info.shape != (6, 6):
+            raise ValueError(f"loop information must be 6x6, got shape {info.shape}")
+        handle = self._next_handle
+        self._next_handle += 1
+        loop = LoopClosure(handle, query_id, candidate_id, T, info)
+        self._loops[handle] = loop
+        self._pending_factors.add(self._loop_factor(loop, robust=True))
+        self._pending_slots.append(("loop", handle))
+        self._unverified.add(handle)
+        return handle
+
+    def _loop_factor(self, loop: LoopClosure, robust: bool) -> gtsam.BetweenFactorPose3:
+        noise = gaussian_from_information(loop.information)
+        if robust:
+            noise = with_kernel(noise, self._kernel)
+        return gtsam.BetweenFactorPose3(loop.query_id, loop.candidate_id, _pose3(loop.T_query_candidate), noise)
+
+    def remove_loop(self, handle: int) -> LoopClosure:
+        """Take a loop out of the graph; it leaves the optimization at the next ``update()``."""
+        if handle not in self._loops:
+            raise KeyError(f"no live loop with handle {handle}")
+        loop = self._loops.pop(handle)
+        self._unverified.discard(handle)
+        if handle in self._loop_slots:
+            self._pending_removals.append(self._loop_slots.pop(handle))
+        else:  # still pending: drop it from the buffer
+            self._drop_pending_loop(handle)
+        return loop
+
+    def _drop_pending_loop(self, handle: int) -> None:
+        factors, slots = gtsam.NonlinearFactorGraph(), []
+        for i, slot in enumerate(self._pending_slots):
+            if slot != ("loop", handle):
+                factors.add(self._pending_factors.at(i))
+                slots.append(slot)
+        self._pending_factors, self._pending_slots = factors, slots
+
+    # ---------------------------------------------------------------- solving
+    def update(self) -> list[LoopClosure]:
+        """One iSAM2 update with everything added or removed since the last one (plus
+        ``cfg.extra_iterations`` further iSAM2 iterations). With ``cfg.gnc_verification`` and new
+        loops, the loops are then verified; returns the loops that verification removed."""
+        if not self._node_ids:
+            return []
+        result = self._isam.update(self._pending_factors, self._pending_values, self._pending_removals)
+        for (kind, key), slot in zip(self._pending_slots, result.getNewFactorsIndices(), strict=True):
+            if kind == "fixed":
+                self._fixed_slots[key] = slot
+            else:
+                self._loop_slots[key] = slot
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._pending_slots, self._pending_removals = [], []
+        self._guess.clear()
+        for _ in range(self.cfg.extra_iterations):
+            self._isam.update()
+        self._estimate = self._isam.calculateEstimate()
+        if self.cfg.gnc_verification and self._unverified:
+            return self.verify_loops()
+        return []
+
+    def verify_loops(self) -> list[LoopClosure]:
+        """Re-solve the whole graph with graduated non-convexity (prior and odometry as known
+        inliers, loops with their plain Gaussian noise) and remove the loops whose weight falls to
+        zero. iSAM2 restarts from the GNC solution. Returns the removed loops."""
+        if self._pending_slots or self._pending_removals:
+            self.update_without_verification()
+        self._unverified.clear()
+        if not self._loops:
+            return []
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in self._fixed:
+            graph.add(factor)
+        handles = list(self._loops)
+        for h in handles:
+            graph.add(self._loop_factor(self._loops[h], robust=False))
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(self.cfg.gnc_inner_iterations)
+        params = gtsam.GncLMParams(lm)
+        params.setLossType(gtsam.GncLossType.TLS if self.cfg.gnc_loss == "tls" else gtsam.GncLossType.GM)
+        params.setKnownInliers(list(range(len(self._fixed))))
+        params.setMaxIterations(self.cfg.gnc_max_iterations)
+        optimizer = gtsam.GncLMOptimizer(graph, self._estimate, params)
+        optimizer.setInlierCostThresholdsAtProbability(self.cfg.gnc_inlier_probability)
+        solution = optimizer.optimize()
+        weights = np.asarray(optimizer.getWeights()).ravel()[len(self._fixed) :]
+        removed = []
+        for h, w in zip(handles, weights, strict=True):
+            self._loops[h].weight = float(w)
+            if w < 0.5:
+                removed.append(self._loops.pop(h))
+                self._loop_slots.pop(h, None)
+        self._rebuild(solution)
+        return removed
+
+    def update_without_verification(self) -> None:
+        verify, self.cfg.gnc_verification = self.cfg.gnc_verification, False
+        try:
+            self.update()
+        finally:
+            self.cfg.gnc_verification = verify
+
+    def _rebuild(self, values: gtsam.Values) -> None:
+        """A fresh iSAM2 over the live factors, linearized at ``values``."""
+        self._isam = self._new_isam()
+        factors = gtsam.NonlinearFactorGraph()
+        slots: list[tuple[str, int]] = []
+        for i, factor in enumerate(self._fixed):
+            factors.add(factor)
+            slots.append(("fixed", i))
+        for h, loop in self._loops.items():
+            factors.add(self._loop_factor(loop, robust=True))
+            slots.append(("loop", h))
+        result = self._isam.update(factors, values)
+        self._fixed_slots.clear()
+        self._loop_slots.clear()
+        for (kind, key), slot in zip(slots, result.getNewFactorsIndices(), strict=True):
+            (self._fixed_slots if kind == "fixed" else self._loop_slots)[key] = slot
+        for _ in range(self.cfg.extra_iterations):
+            self._isam.update()
+        self._estimate = self._isam.calculateEstimate()
+
+    # ---------------------------------------------------------------- reading
+    def _current_pose(self, submap_id: int) -> np.ndarray:
+        if submap_id in self._guess:
+            return self._guess[submap_id]
+        return self._estimate.atPose3(submap_id).matrix()
+
+    @property
+    def submap_ids(self) -> list[int]:
+        return list(self._node_ids)
+
+    @property
+    def loops(self) -> dict[int, LoopClosure]:
+        """The live loops by handle."""
+        return dict(self._loops)
+
+    def estimate(self) -> dict[int, np.ndarray]:
+        """The current optimized T_world_submap of every committed submap."""
+        keys, poses = self.estimate_array()
+        return {int(k): p for k, p in zip(keys, poses, strict=True)}
+
+    def estimate_array(self) -> tuple[np.ndarray, np.ndarray]:
+        """(submap ids (M,) sorted, poses (M, 4, 4)) of the current estimate."""
+        if self._estimate.size() == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4))
+        return poses_from_values(self._estimate)
+
+    def values(self) -> gtsam.Values:
+        return gtsam.Values(self._estimate)
+
+    def marginal_covariance(self, submap_id: int) -> np.ndarray:
+        """6x6 marginal covariance of a submap pose, in its own frame, rotation then translation."""
+        if self._pending_slots or self._pending_removals:
+            raise RuntimeError("call update() before asking for covariances")
+        if not self._estimate.exists(int(submap_id)):
+            raise KeyError(f"submap {submap_id} is not in the pose graph")
+        return np.asarray(self._isam.marginalCovariance(int(submap_id)))
+
+    def factor_graph(self, robust: bool = True) -> gtsam.NonlinearFactorGraph:
+        """The live factors (prior, odometry, loops); loops with plain Gaussian noise if not ``robust``."""
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in self._fixed:
+            graph.add(factor)
+        for loop in self._loops.values():
+            graph.add(self._loop_factor(loop, robust=robust))
+        return graph
+
+    def error(self) -> float:
+        """Total factor-graph error (0.5 * sum of squared whitened residuals, kernels applied)."""
+        return float(self.factor_graph().error(self._estimate))
+
+    def to_g2o(self, path: str | Path) -> None:
+        """Write the graph (base Gaussian noise) and the current estimate as a g2o file, atomically."""
+        from regrace_slam.backend.g2o import write_g2o
+
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in self._fixed[1:]:
+            graph.add(factor)
+        for loop in self._loops.values():
+            graph.add(self._loop_factor(loop, robust=False))
+        write_g2o(path, graph, self._estimate)

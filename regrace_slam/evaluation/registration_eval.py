@@ -1,0 +1,122 @@
+"""Registration metrics (DESIGN.md section 5): a pair succeeds if its relative translation error is at
+most 2 m and its relative rotation error at most 5 deg; mean RTE (cm) and RRE (deg) over successes."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from regrace_slam.io.atomic import atomic_path
+
+
+@dataclass
+class RegistrationMetrics:
+    pairs: int
+    successes: int
+    success_rate: float
+    rte_cm: float  # mean over successes
+    rre_deg: float  # mean over successes
+    max_rte_m: float
+    max_rre_deg: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def relative_errors(estimated: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m) and rotation (deg) of inv(truth) @ estimated, for (N, 4, 4) stacks."""
+    est = np.asarray(estimated, dtype=np.float64).reshape(-1, 4, 4)
+    gt = np.asarray(truth, dtype=np.float64).reshape(-1, 4, 4)
+    err = np.linalg.inv(gt) @ est
+    rte = np.linalg.norm(err[:, :3, 3], axis=1)
+    cos = np.clip((np.trace(err[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return rte, np.degrees(np.arccos(cos))
+
+
+def summarize_registration(
+    rte_m: np.ndarray, rre_deg: np.ndarray, max_rte_m: float = 2.0, max_rre_deg: float = 5.0
+) -> RegistrationMetrics:
+    rte_m = np.asarray(rte_m, dtype=np.float64)
+    rre_deg = np.asarray(rre_deg, dtype=np.float64)
+    ok = (rte_m <= max_rte_m) & (rre_deg <= max_rre_deg)
+    n, k = int(rte_m.size), int(ok.sum())
+    return RegistrationMetrics(
+        pairs=n,
+        successes=k,
+        success_rate=k / n if n else 0.0,
+        rte_cm=float(100.0 * rte_m[ok].mean()) if k else float("nan"),
+        rre_deg=float(rre_deg[ok].mean()) if k else float("nan"),
+        max_rte_m=max_rte_m,
+        max_rre_deg=max_rre_deg,
+    )
+
+
+def pairs_within(
+    positions: np.ndarray,
+    max_distance_m: float = 20.0,
+    timestamps: np.ndarray | None = None,
+    min_time_gap_s: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 2) index pairs (i < j) of submaps within ``max_distance_m`` and their distances; with
+    ``timestamps``, only pairs at least ``min_time_gap_s`` apart in time (revisits, not neighbours)."""
+    positions = np.asarray(positions, dtype=np.float64)
+    tree = cKDTree(positions)
+    pairs = tree.query_pairs(max_distance_m, output_type="ndarray").astype(np.int64)
+    if len(pairs) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0)
+    pairs = np.sort(pairs, axis=1)
+    if timestamps is not None:
+        t = np.asarray(timestamps, dtype=np.float64)
+        pairs = pairs[np.abs(t[pairs[:, 1]] - t[pairs[:, 0]]) >= min_time_gap_s]
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    dist = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
+    return pairs, dist
+
+
+def success_by_distance(
+    distances: np.ndarray, success: np.ndarray, bin_m: float = 2.0, max_m: float = 20.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bin centres, success rate per bin (NaN where empty) and pair counts per bin."""
+    edges = np.arange(0.0, max_m + bin_m, bin_m)
+    which = np.clip(np.digitize(distances, edges) - 1, 0, len(edges) - 2)
+    counts = np.bincount(which, minlength=len(edges) - 1)
+    hits = np.bincount(which, weights=np.asarray(success, dtype=np.float64), minlength=len(edges) - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = np.where(counts > 0, hits / counts, np.nan)
+    return 0.5 * (edges[:-1] + edges[1:]), rate, counts
+
+
+def plot_success_vs_distance(
+    distances: np.ndarray,
+    success: np.ndarray,
+    path: str | Path,
+    bin_m: float = 2.0,
+    max_m: float = 20.0,
+    title: str = "",
+) -> None:
+    """Success rate per pair-distance bin (bars) with the pair count per bin, written atomically as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    centres, rate, counts = success_by_distance(distances, success, bin_m, max_m)
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.bar(centres, np.nan_to_num(rate), width=0.9 * bin_m, color="tab:blue")
+    for c, r, n in zip(centres, rate, counts, strict=True):
+        if n:
+            ax.text(c, min(np.nan_to_num(r) + 0.02, 1.0), str(int(n)), ha="center", fontsize=7)
+    ax.set_xlabel("distance between the submaps of a pair (m)")
+    ax.set_ylabel("registration success rate")
+    ax.set_ylim(0, 1.08)
+    ax.set_xlim(0, max_m)
+    ax.grid(alpha=0.3, axis="y")
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)

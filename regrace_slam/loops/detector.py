@@ -1,0 +1,142 @@
+"""Revisit detection: retrieve by global descriptor, then re-rank by geometric consistency.
+
+The descriptor alone confuses look-alike places; the objects' layout does not. Each of the top-k
+candidates gets mutual-nearest-neighbour object matches, a RANSAC model over the matched centres and
+the consistency score C over the model's inliers; the candidate with the highest C wins, and it is
+a revisit if C exceeds the configured threshold. RANSAC runs for all candidates in one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from regrace_slam.config import LoopConfig
+from regrace_slam.loops.consistency import consistency_score
+from regrace_slam.loops.database import DescriptorDatabase, Retrieval, VectorIndex
+from regrace_slam.loops.matching import mutual_nearest_neighbours
+from regrace_slam.loops.ransac import ransac_rigid_batch
+from regrace_slam.model.types import SubmapDescriptor
+from regrace_slam.objects.types import SubmapObjects
+
+
+@dataclass
+class CandidateScore:
+    """One re-ranked candidate. ``transform`` is T_query_candidate from RANSAC on object centres;
+    ``inlier_pairs`` rows are (query object index, candidate object index)."""
+
+    candidate_id: int
+    descriptor_distance: float
+    score: float
+    transform: np.ndarray  # (4, 4)
+    inlier_pairs: np.ndarray  # (I, 2) int64
+    num_matches: int
+
+
+@dataclass
+class LoopDetection:
+    """The outcome for one query. ``candidate_id`` is -1 when no submap was old enough."""
+
+    query_id: int
+    candidate_id: int
+    score: float
+    is_revisit: bool
+    transform: np.ndarray  # (4, 4) T_query_candidate (RANSAC), identity when there is no candidate
+    inlier_pairs: np.ndarray  # (I, 2) int64
+    descriptor_distance: float
+    candidates: list[CandidateScore] = field(default_factory=list)  # in retrieval order
+
+    def ranked(self) -> list[CandidateScore]:
+        """Candidates by decreasing consistency score (ties: nearer descriptor first)."""
+        return sorted(self.candidates, key=lambda c: -c.score)
+
+
+@dataclass
+class _Entry:
+    centres: np.ndarray
+    features: np.ndarray
+
+
+class LoopDetector:
+    """Holds the past submaps (descriptor, object centres and features) and finds revisits."""
+
+    def __init__(self, cfg: LoopConfig | None = None, index: VectorIndex | None = None):
+        self.cfg = cfg if cfg is not None else LoopConfig()
+        self.database = DescriptorDatabase(self.cfg.time_exclusion_s, self.cfg.top_k, index)
+        self._entries: dict[int, _Entry] = {}
+
+    def __len__(self) -> int:
+        return len(self.database)
+
+    def add(self, descriptor: SubmapDescriptor, objects: SubmapObjects, timestamp: float) -> None:
+        _check_pair(descriptor, objects)
+        self.database.add(descriptor.submap_id, timestamp, descriptor.global_descriptor)
+        self._entries[descriptor.submap_id] = _Entry(
+            np.asarray(objects.centres, dtype=np.float64), np.asarray(descriptor.object_features)
+        )
+
+    def retrieve(self, descriptor: SubmapDescriptor, timestamp: float) -> Retrieval:
+        return self.database.query(descriptor.global_descriptor, timestamp)
+
+    def rerank(
+        self, descriptor: SubmapDescriptor, objects: SubmapObjects, retrieval: Retrieval
+    ) -> list[CandidateScore]:
+        """Consistency score and RANSAC model of each retrieved candidate, in retrieval order."""
+        _check_pair(descriptor, objects)
+        cfg = self.cfg
+        q_centres = np.asarray(objects.centres, dtype=np.float64)
+        matches, src, dst = [], [], []
+        for cid in retrieval.ids:
+            entry = self._entries[int(cid)]
+            m = mutual_nearest_neighbours(descriptor.object_features, entry.features)
+            matches.append(m)
+            src.append(entry.centres[m[:, 1]])
+            dst.append(q_centres[m[:, 0]])
+        models = ransac_rigid_batch(
+            src,
+            dst,
+            cfg.ransac_iterations,
+            cfg.ransac_sample,
+            cfg.edge_ratio,
+            cfg.inlier_m,
+            cfg.seed,
+            cfg.ransac_max_models,
+        )
+        out = []
+        for cid, dist, m, s, d, model in zip(
+            retrieval.ids, retrieval.distances, matches, src, dst, models, strict=True
+        ):
+            inl = model.inliers
+            score = consistency_score(d[inl], s[inl], cfg.consistency_tolerance_m)
+            out.append(CandidateScore(int(cid), float(dist), score, model.transform, m[inl], len(m)))
+        return out
+
+    def detect(self, descriptor: SubmapDescriptor, objects: SubmapObjects, timestamp: float) -> LoopDetection:
+        """Retrieve, re-rank and decide; the query itself is not added (call ``add`` afterwards)."""
+        retrieval = self.retrieve(descriptor, timestamp)
+        if len(retrieval) == 0:
+            return LoopDetection(
+                descriptor.submap_id, -1, 0.0, False, np.eye(4), np.zeros((0, 2), np.int64), np.inf, []
+            )
+        scored = self.rerank(descriptor, objects, retrieval)
+        best = max(range(len(scored)), key=lambda i: (scored[i].score, -i))
+        b = scored[best]
+        return LoopDetection(
+            descriptor.submap_id,
+            b.candidate_id,
+            b.score,
+            b.score > self.cfg.threshold,
+            b.transform,
+            b.inlier_pairs,
+            b.descriptor_distance,
+            scored,
+        )
+
+
+def _check_pair(descriptor: SubmapDescriptor, objects: SubmapObjects) -> None:
+    if len(descriptor.object_features) != len(objects):
+        raise ValueError(
+            f"submap {descriptor.submap_id}: {len(descriptor.object_features)} object features "
+            f"for {len(objects)} objects"
+        )

@@ -1,0 +1,178 @@
+"""Rigid RANSAC over matched object centres, vectorized over every hypothesis (and every candidate).
+
+A submap pair has only ~20 matched objects, so one model costs almost nothing and the work is in
+the number of hypotheses: all samples are drawn, filtered by the edge-length check and solved by a
+batched Kabsch (SVD of (H, 3, 3)) in one go, for all candidates of a query together.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class RansacResult:
+    """Best rigid model mapping ``src`` onto ``dst`` (dst ~ R @ src + t).
+
+    ``inliers`` is a boolean mask over the correspondences; with fewer than 3 correspondences, or when
+    no sample passes the edge-length check, the transform is the identity and no pair is an inlier."""
+
+    transform: np.ndarray  # (4, 4) float64
+    inliers: np.ndarray  # (K,) bool
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares rigid transforms (no scale) for batches: src, dst (..., N, 3) -> (..., 4, 4).
+
+    ``weights`` (..., N) are 0/1 masks or non-negative weights; rows without weight are ignored."""
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if weights is None:
+        weights = np.ones(src.shape[:-1])
+    w = np.asarray(weights, dtype=np.float64)[..., None]
+    wsum = np.maximum(w.sum(axis=-2, keepdims=True), 1e-12)
+    mu_s = (w * src).sum(axis=-2, keepdims=True) / wsum
+    mu_d = (w * dst).sum(axis=-2, keepdims=True) / wsum
+    cov = np.swapaxes(w * (src - mu_s), -1, -2) @ (dst - mu_d)  # (..., 3, 3) = sum s d^T
+    u, _, vt = np.linalg.svd(cov)
+    det = np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2))
+    d = np.ones(cov.shape[:-1])
+    d[..., 2] = np.sign(det) + (det == 0)
+    rot = np.swapaxes(vt, -1, -2) @ (d[..., :, None] * np.swapaxes(u, -1, -2))
+    out = np.zeros(cov.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = mu_d[..., 0, :] - (rot @ mu_s[..., 0, :, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _draw_samples(rng: np.random.Generator, counts: np.ndarray, hypotheses: int, size: int) -> np.ndarray:
+    """(B, H, size) indices, distinct within a sample, each in [0, counts[b]), uniformly.
+
+    The j-th index is drawn among the counts - j values not taken yet: a draw r is moved past every
+    taken value <= it, in increasing order, which maps it onto the r-th free value."""
+    u = rng.random((counts.size, hypotheses, size))
+    taken = np.zeros((counts.size, hypotheses, 0), dtype=np.int64)
+    for j in range(size):
+        r = np.floor(u[..., j] * (counts[:, None] - j)).astype(np.int64)
+        for c in np.moveaxis(np.sort(taken, axis=-1), -1, 0):
+            r += r >= c
+        taken = np.concatenate([taken, r[..., None]], axis=-1)
+    return taken
+
+
+def _distances(points: np.ndarray) -> np.ndarray:
+    """(B, K, 3) -> (B, K, K) distances between the points of each set."""
+    return np.linalg.norm(points[:, :, None, :] - points[:, None, :, :], axis=-1)
+
+
+def ransac_rigid_batch(
+    src: list[np.ndarray],
+    dst: list[np.ndarray],
+    iterations: int = 1000,
+    sample_size: int = 4,
+    edge_ratio: float = 0.8,
+    inlier_m: float = 1.0,
+    seed: int = 0,
+    max_models: int | None = 256,
+    refinements: int = 2,
+) -> list[RansacResult]:
+    """One RANSAC per correspondence set (src[b][k] <-> dst[b][k]), all solved together.
+
+    A sample is kept only if every edge between its points has the same length in both sets up to
+    ``edge_ratio`` (min/max). Of the samples that pass, at most ``max_models`` per set (the first drawn)
+    are solved: outliers rarely pass the check, so many passing samples mean a high inlier ratio, for
+    which a few hundred models are far more than enough; it bounds the SVDs. The best model has the most inliers (ties: smallest summed residual);
+    it is then refit on its inliers ``refinements`` times. Seeded: the same input gives the same answer.
+    """
+    if len(src) != len(dst):
+        raise ValueError("src and dst must hold the same number of correspondence sets")
+    counts = np.array([len(s) for s in src], dtype=np.int64)
+    for s, d in zip(src, dst, strict=True):
+        if len(s) != len(d):
+            raise ValueError("each src set must have as many points as its dst set")
+    results: list[RansacResult | None] = [None] * len(src)
+    solvable = np.flatnonzero(counts >= 3)
+    for b in np.flatnonzero(counts < 3):
+        results[b] = RansacResult(np.eye(4), np.zeros(counts[b], dtype=bool))
+    if solvable.size == 0:
+        return results  # type: ignore[return-value]
+
+    cnt = counts[solvable]
+    kmax = int(cnt.max())
+    bsz = solvable.size
+    s_pad = np.zeros((bsz, kmax, 3))
+    d_pad = np.zeros((bsz, kmax, 3))
+    valid = np.arange(kmax)[None, :] < cnt[:, None]
+    for row, b in enumerate(solvable):
+        s_pad[row, : cnt[row]] = src[b]
+        d_pad[row, : cnt[row]] = dst[b]
+
+    rng = np.random.default_rng(seed)
+    size = int(min(sample_size, cnt.min()))
+    idx = _draw_samples(rng, cnt, iterations, size)  # (B, H, S)
+    rows = np.arange(bsz)[:, None, None]
+    # Edge-length check on every pair of the sample, looked up in a per-set table of which match
+    # pairs keep their distance (min/max >= edge_ratio); coincident points (0/0) fail it.
+    ds, dd = _distances(s_pad), _distances(d_pad)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        compatible = np.minimum(ds, dd) / np.maximum(ds, dd) >= edge_ratio
+    keep = np.ones(idx.shape[:2], dtype=bool)
+    for a, b in zip(*np.triu_indices(size, k=1), strict=True):
+        keep &= compatible[rows[..., 0], idx[..., a], idx[..., b]]
+    if max_models is not None:
+        keep &= np.cumsum(keep, axis=1) <= max_models
+    bi, hi = np.nonzero(keep)
+
+    best_tf = np.tile(np.eye(4), (bsz, 1, 1))
+    best_in = np.zeros((bsz, kmax), dtype=bool)
+    if bi.size:
+        smp = idx[bi, hi]  # (V, S)
+        models = kabsch(s_pad[bi[:, None], smp], d_pad[bi[:, None], smp])  # (V, 4, 4)
+        moved = s_pad[bi] @ np.swapaxes(models[:, :3, :3], 1, 2) + models[:, None, :3, 3]
+        resid = np.linalg.norm(moved - d_pad[bi], axis=-1)  # (V, K)
+        inl = (resid < inlier_m) & valid[bi]
+        n_in = inl.sum(axis=1)
+        cost = np.where(inl, resid, 0.0).sum(axis=1)
+        # Per candidate, the hypothesis with the most inliers, then the smallest residual sum.
+        order = np.lexsort((cost, -n_in, bi))
+        first = order[np.r_[True, bi[order][1:] != bi[order][:-1]]]
+        winners = bi[first]
+        best_tf[winners] = models[first]
+        best_in[winners] = inl[first]
+
+    for _ in range(refinements):
+        ok = best_in.sum(axis=1) >= 3
+        if not ok.any():
+            break
+        refit = kabsch(s_pad[ok], d_pad[ok], best_in[ok])
+        moved = s_pad[ok] @ np.swapaxes(refit[:, :3, :3], 1, 2) + refit[:, None, :3, 3]
+        inl = (np.linalg.norm(moved - d_pad[ok], axis=-1) < inlier_m) & valid[ok]
+        better = inl.sum(axis=1) >= best_in[ok].sum(axis=1)
+        sel = np.flatnonzero(ok)[better]
+        best_tf[sel] = refit[better]
+        best_in[sel] = inl[better]
+
+    for row, b in enumerate(solvable):
+        results[b] = RansacResult(best_tf[row], best_in[row, : cnt[row]].copy())
+    return results  # type: ignore[return-value]
+
+
+def ransac_rigid(
+    src: np.ndarray,
+    dst: np.ndarray,
+    iterations: int = 1000,
+    sample_size: int = 4,
+    edge_ratio: float = 0.8,
+    inlier_m: float = 1.0,
+    seed: int = 0,
+    max_models: int | None = 256,
+) -> RansacResult:
+    """RANSAC for one correspondence set; see ``ransac_rigid_batch``."""
+    return ransac_rigid_batch([src], [dst], iterations, sample_size, edge_ratio, inlier_m, seed, max_models)[0]

@@ -1,0 +1,21 @@
+"""Named variants of the configuration. The reference one (the defaults) is for GPUs; the CPU one uses
+fewer points per object so that training fits a few CPU cores. Both run the same code."""
+
+from __future__ import annotations
+
+from regrace_slam.config import Config
+
+CPU_POINTS_PER_OBJECT = 256
+CPU_STAGE_POINTS = [256, 128]
+CPU_BATCH_PAIRS = 8
+
+
+def cpu_config(cfg: Config) -> Config:
+    """``cfg`` with the CPU network size: 256 points per object, stages of 256 and 128 points, batches of
+    8 (query, positive) pairs. The object extractor still delivers its own count (a farthest point
+    sample), of which the network takes the first 256."""
+    model = cfg.model.model_copy(
+        update={"points_per_object": CPU_POINTS_PER_OBJECT, "stage_points": list(CPU_STAGE_POINTS)}
+    )
+    training = cfg.training.model_copy(update={"batch_pairs": CPU_BATCH_PAIRS})
+    return cfg.model_copy(update={"model": model, "training": training})

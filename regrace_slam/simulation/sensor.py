@@ -1,0 +1,152 @@
+"""A Velodyne HDL-64E as on the KITTI car, cast against the world with Embree (open3d RaycastingScene).
+
+The scan keeps the imperfections that make real odometry drift: every column is fired from the pose
+at its own time in the 0.1 s sweep (no deskewing, like raw KITTI), the true beam elevations differ
+from the calibrated ones by ~0.2 deg (so points come out slightly low, as in KITTI's scans), each beam
+has a small range offset, ranges carry 2 cm noise, and weak returns (dark, far, grazing) drop out."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT, Mesh
+from regrace_slam.simulation.trajectory import Trajectory
+from regrace_slam.simulation.world import World
+
+
+def hdl64e_elevations() -> np.ndarray:
+    """Nominal beam elevations (deg): upper block +2 .. -8.33, lower block -8.83 .. -24.9."""
+    return np.r_[np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]
+
+
+@dataclass(frozen=True)
+class LidarModel:
+    azimuth_steps: int = 2083
+    rate_hz: float = 10.0
+    max_range_m: float = 120.0
+    min_range_m: float = 2.5
+    range_noise_m: float = 0.02
+    beam_range_bias_m: float = 0.01  # sigma of each beam's constant range offset
+    vertical_bias_deg: float = 0.205  # mean error of the calibrated elevations
+    vertical_bias_spread_deg: float = 0.03  # beam-to-beam spread of that error
+    dropout: float = 0.015  # random loss of returns
+    detection_threshold: float = 0.012  # weakest return power (reflectivity * sqrt(cos) / (r / 50 m)^2)
+
+
+@dataclass
+class RawScan:
+    """Ray hits of one scan before the sensor's detection, noise and calibration error."""
+
+    index: int
+    rays: np.ndarray  # (R, 6) float32 world origin and direction, column-major firing order
+    t_hit: np.ndarray  # (R,) float32, inf where nothing was hit
+    normal: np.ndarray  # (R, 3) float32
+    semantic: np.ndarray  # (R,) uint16
+    instance: np.ndarray  # (R,) uint16
+    reflectivity: np.ndarray  # (R,) float32
+
+
+def _mesh_scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.faces))
+    return scene
+
+
+class LidarSimulator:
+    """Casts scans of ``world`` along a trajectory; the sensor's per-beam errors are fixed by ``seed``."""
+
+    def __init__(self, world: World, model: LidarModel, seed: int):
+        self.world = world
+        self.model = model
+        self.seed = seed
+        self.scene = _mesh_scene(world.mesh)
+        rng = np.random.default_rng([seed, 0x5E5])
+        nominal = np.deg2rad(hdl64e_elevations())
+        bias = np.deg2rad(model.vertical_bias_deg + model.vertical_bias_spread_deg * rng.standard_normal(64))
+        self.beam_range_bias = (model.beam_range_bias_m * rng.standard_normal(64)).astype(np.float32)
+        a = model.azimuth_steps
+        # Column c fires at fraction (c + 0.5) / a of the sweep, turning clockwise from behind the car,
+        # so the middle of the sweep (the scan's timestamp) looks straight ahead.
+        self.sweep_fraction = (np.arange(a) + 0.5) / a
+        azimuth = np.pi - 2 * np.pi * self.sweep_fraction
+        self.dir_true = self._directions(azimuth, nominal + bias).astype(np.float32)
+        self.dir_nominal = self._directions(azimuth, nominal).reshape(-1, 3).astype(np.float32)
+
+    @staticmethod
+    def _directions(azimuth: np.ndarray, elevation: np.ndarray) -> np.ndarray:
+        az, el = np.meshgrid(azimuth, elevation, indexing="ij")  # (columns, beams)
+        return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+
+    def _cast(self, scene, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        return ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), ans["primitive_normals"].numpy()
+
+    def cast(self, trajectory: Trajectory, index: int) -> RawScan:
+        """Cast the rays of scan ``index``, each column from the pose at its firing time."""
+        m = self.model
+        t_ref = float(trajectory.scan_times[index])
+        col_times = t_ref + (self.sweep_fraction - 0.5) / m.rate_hz
+        poses = trajectory.poses_at(col_times)  # (A, 4, 4)
+        rays = np.empty((len(poses), 64, 6), dtype=np.float32)
+        rays[:, :, :3] = poses[:, None, :3, 3]
+        rot = poses[:, None, :3, :3].astype(np.float32)
+        d = self.dir_true
+        rays[:, :, 3:] = d[..., 0:1] * rot[..., 0] + d[..., 1:2] * rot[..., 1] + d[..., 2:3] * rot[..., 2]
+        rays = rays.reshape(-1, 6)
+        t_hit, prim, normal = self._cast(self.scene, rays)
+        mesh = self.world.mesh
+        prim = np.where(np.isfinite(t_hit), prim, 0).astype(np.int64)
+        semantic, instance, refl = mesh.semantic[prim], mesh.instance[prim], mesh.reflectivity[prim]
+
+        traffic = self.world.traffic
+        centre = poses[len(poses) // 2, :3, 3]
+        movers = traffic.mesh_at(t_ref, self.world.layout, centre, 100.0) if traffic is not None else None
+        if movers is not None:
+            t2, p2, n2 = self._cast(_mesh_scene(movers), rays)
+            nearer = t2 < t_hit
+            if nearer.any():
+                p2 = p2[nearer].astype(np.int64)
+                t_hit[nearer], normal[nearer] = t2[nearer], n2[nearer]
+                semantic[nearer], instance[nearer] = movers.semantic[p2], movers.instance[p2]
+                refl[nearer] = movers.reflectivity[p2]
+        return RawScan(index, rays, t_hit, normal, semantic, instance, refl)
+
+    def finish(self, raw: RawScan) -> tuple[np.ndarray, np.ndarray]:
+        """Returns of a cast scan: (N, 4) float32 x, y, z, intensity in the sensor frame, and (N,)
+        uint32 SemanticKITTI labels (semantic | instance << 16), in firing order."""
+        m = self.model
+        t_hit = raw.t_hit
+        idx = np.flatnonzero(np.isfinite(t_hit) & (t_hit >= m.min_range_m) & (t_hit <= m.max_range_m))
+        r = t_hit[idx]
+        d = raw.rays[idx, 3:]
+        semantic, instance, refl = raw.semantic[idx], raw.instance[idx], raw.reflectivity[idx]
+        ground = np.flatnonzero(semantic == GROUND_FROM_LAYOUT)
+        if ground.size:
+            xy = raw.rays[idx[ground], :2] + r[ground, None] * d[ground, :2]
+            cells = self.world.layout.cells(xy)
+            semantic[ground] = self.world.layout.label[cells]
+            refl[ground] = self.world.layout.reflectivity[cells]
+        cos_inc = np.clip(np.abs((raw.normal[idx] * d).sum(axis=1)), 1e-3, 1.0)
+
+        rng = np.random.default_rng([self.seed, raw.index])
+        power = refl * np.sqrt(cos_inc) / (r / 50.0) ** 2
+        thr = m.detection_threshold
+        p_detect = (1.0 - m.dropout) / (1.0 + np.exp(-(power - thr) / (0.25 * thr)))
+        keep = np.flatnonzero(rng.random(r.size, dtype=np.float32) < p_detect)
+        noise = rng.standard_normal(r.size, dtype=np.float32)
+        r_meas = r + m.range_noise_m * noise + self.beam_range_bias[idx % 64]
+        intensity = refl * (0.35 + 0.65 * cos_inc) * (1.0 - 0.25 * r / m.max_range_m)
+        intensity += 0.02 * rng.standard_normal(r.size, dtype=np.float32)
+
+        points = np.empty((keep.size, 4), dtype=np.float32)
+        points[:, :3] = self.dir_nominal[idx[keep]] * r_meas[keep, None]
+        points[:, 3] = np.clip(intensity[keep], 0.0, 0.99)
+        labels = semantic[keep].astype(np.uint32) | (instance[keep].astype(np.uint32) << 16)
+        return points, labels
+
+    def scan(self, trajectory: Trajectory, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """``finish(cast(...))``: the points and labels of scan ``index``."""
+        return self.finish(self.cast(trajectory, index))

@@ -1,0 +1,95 @@
+import numpy as np
+import pytest
+
+from regrace_slam.loops.ransac import kabsch, ransac_rigid, ransac_rigid_batch
+
+
+def random_transform(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    t = np.eye(4)
+    t[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    t[:3, 3] = rng.uniform(-20, 20, 3)
+    return t
+
+
+def apply(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ t[:3, :3].T + t[:3, 3]
+
+
+def test_kabsch_recovers_batched_transforms_exactly():
+    rng = np.random.default_rng(0)
+    ts = np.stack([random_transform(rng) for _ in range(50)])
+    src = rng.uniform(-30, 30, (50, 6, 3))
+    dst = np.einsum("bij,bkj->bki", ts[:, :3, :3], src) + ts[:, None, :3, 3]
+    np.testing.assert_allclose(kabsch(src, dst), ts, atol=1e-9)
+
+
+def test_kabsch_never_returns_a_reflection():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(200, 5, 3))
+    dst = src * np.array([1.0, 1.0, -1.0])  # mirrored: the best rotation is not the reflection
+    rot = kabsch(src, dst)[:, :3, :3]
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ransac_recovers_transform_with_half_outlier_matches(seed):
+    rng = np.random.default_rng(100 + seed)
+    truth = random_transform(rng)
+    n = 24
+    src = np.c_[rng.uniform(-40, 40, (n, 2)), rng.uniform(0, 6, n)]
+    dst = apply(truth, src) + rng.normal(scale=0.05, size=(n, 3))
+    outliers = rng.permutation(n)[: n // 2]
+    # Wrong matches: each outlier points at another object's counterpart.
+    dst[outliers] = dst[np.roll(outliers, 1)] + rng.normal(scale=0.5, size=(len(outliers), 3))
+
+    res = ransac_rigid(src, dst, iterations=1000, sample_size=4, edge_ratio=0.8, inlier_m=1.0, seed=seed)
+
+    expected = np.ones(n, bool)
+    expected[outliers] = False
+    moved = apply(res.transform, src)
+    assert np.linalg.norm(moved[expected] - dst[expected], axis=1).max() < 0.3
+    np.testing.assert_allclose(res.transform[:3, :3], truth[:3, :3], atol=5e-3)
+    np.testing.assert_allclose(res.transform[:3, 3], truth[:3, 3], atol=0.1)
+    # Every true match is found; at most a chance outlier lands within the 1 m inlier band.
+    assert res.inliers[expected].all()
+    assert res.inliers[~expected].sum() <= 1
+
+
+def test_ransac_is_repeatable_with_a_seed():
+    rng = np.random.default_rng(7)
+    src = rng.uniform(-30, 30, (15, 3))
+    dst = rng.uniform(-30, 30, (15, 3))  # pure noise: the answer depends on the samples drawn
+    a = ransac_rigid(src, dst, iterations=200, seed=3)
+    b = ransac_rigid(src, dst, iterations=200, seed=3)
+    np.testing.assert_array_equal(a.transform, b.transform)
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+
+
+def test_edge_length_check_rejects_inconsistent_samples():
+    rng = np.random.default_rng(8)
+    src = rng.uniform(-30, 30, (12, 3))
+    dst = src * 3.0  # a scaled copy: every edge is 3x longer, so no rigid sample passes
+    res = ransac_rigid(src, dst, iterations=500, edge_ratio=0.8, seed=0)
+    assert res.num_inliers == 0
+    np.testing.assert_array_equal(res.transform, np.eye(4))
+
+
+def test_batch_handles_sets_of_different_sizes_and_too_few_matches():
+    rng = np.random.default_rng(9)
+    truths = [random_transform(rng) for _ in range(3)]
+    sizes = [5, 30, 2]
+    src = [rng.uniform(-30, 30, (k, 3)) for k in sizes]
+    dst = [apply(t, s) for t, s in zip(truths, src, strict=True)]
+    res = ransac_rigid_batch(src, dst, iterations=300, seed=0)
+    assert [len(r.inliers) for r in res] == sizes
+    for r, t in zip(res[:2], truths[:2], strict=True):
+        np.testing.assert_allclose(r.transform, t, atol=1e-6)
+        assert r.inliers.all()
+    assert res[2].num_inliers == 0  # two matches cannot fix a rigid transform

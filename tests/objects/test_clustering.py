@@ -1,0 +1,68 @@
+"""Clustering: the fast connected-components path is exactly scikit-learn's DBSCAN for
+min_samples <= 2; groups (classes) never share a cluster; numbering is stable."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.cluster import DBSCAN
+
+from regrace_slam.objects.clustering import NOISE, cluster_points
+
+
+def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal up to renaming the clusters (noise must be noise in both)."""
+    if not np.array_equal(a == NOISE, b == NOISE):
+        return False
+    keep = a != NOISE
+    pairs = np.unique(np.stack([a[keep], b[keep]], 1), axis=0)
+    return len(pairs) == len(np.unique(a[keep])) == len(np.unique(b[keep]))
+
+
+@pytest.fixture
+def blobs():
+    rng = np.random.default_rng(0)
+    centres = rng.random((40, 3)) * 30
+    pts = np.concatenate([c + rng.normal(0, 0.4, (150, 3)) for c in centres])
+    return np.concatenate([pts, rng.random((300, 3)) * 30])  # plus scattered noise
+
+
+def test_components_equal_sklearn_dbscan(blobs):
+    ours = cluster_points(blobs, 0.5, 2, method="components")
+    ref = DBSCAN(eps=0.5, min_samples=2).fit_predict(blobs)
+    assert same_partition(ours, ref)
+    assert (ours == NOISE).any() and ours.max() > 10
+
+
+def test_general_min_samples_uses_dbscan(blobs):
+    ours = cluster_points(blobs, 0.6, 5)
+    ref = DBSCAN(eps=0.6, min_samples=5).fit_predict(blobs)
+    assert same_partition(ours, ref)
+    with pytest.raises(ValueError):
+        cluster_points(blobs, 0.6, 5, method="components")
+
+
+def test_groups_never_share_a_cluster():
+    rng = np.random.default_rng(1)
+    pts = rng.random((2000, 3)) * [3, 3, 1]  # one dense blob...
+    groups = (pts[:, 0] > 1.5).astype(int) * 10 + 40  # ...of two classes
+    together = cluster_points(pts, 0.5, 2)
+    apart = cluster_points(pts, 0.5, 2, groups=groups)
+    assert np.unique(together).size == 1
+    assert np.unique(apart).size == 2
+    for c in np.unique(apart):
+        assert np.unique(groups[apart == c]).size == 1
+
+
+def test_numbering_follows_first_points_and_ignores_backend(blobs):
+    a = cluster_points(blobs, 0.5, 2, method="components")
+    b = cluster_points(blobs, 0.5, 2, method="dbscan")
+    np.testing.assert_array_equal(a, b)
+    first = [np.flatnonzero(a == c)[0] for c in range(a.max() + 1)]
+    assert first == sorted(first)
+
+
+def test_empty_and_isolated_points():
+    assert cluster_points(np.zeros((0, 3)), 0.5, 2).shape == (0,)
+    far = np.arange(5)[:, None] * np.array([[10.0, 0, 0]])
+    assert np.all(cluster_points(far, 0.5, 2) == NOISE)

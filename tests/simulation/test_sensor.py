@@ -1,0 +1,86 @@
+"""The simulated HDL-64E: KITTI-sized scans, labels aligned with the points, geometry consistent with
+the ground-truth poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from regrace_slam.config import SimulationConfig
+from regrace_slam.semantics import RAW_NAMES
+from regrace_slam.simulation.generate import lidar_model
+from regrace_slam.simulation.sensor import LidarSimulator, hdl64e_elevations
+from regrace_slam.simulation.trajectory import Trajectory
+
+
+def test_scan_is_kitti_sized_with_aligned_valid_labels(tiny_simulator):
+    sim, traj = tiny_simulator
+    points, labels = sim.scan(traj, 40)
+    assert points.dtype == np.float32 and points.shape[1] == 4
+    assert labels.dtype == np.uint32 and labels.shape == (points.shape[0],)
+    assert 100_000 <= points.shape[0] <= 133_312
+    r = np.linalg.norm(points[:, :3], axis=1)
+    assert r.min() >= 2.4 and r.max() <= 120.2
+    assert 0.0 <= points[:, 3].min() and points[:, 3].max() < 1.0
+    semantic = labels & 0xFFFF
+    assert set(np.unique(semantic).tolist()) <= set(RAW_NAMES)
+    # Ground classes carry no instance; objects do.
+    instance = labels >> 16
+    assert np.all(instance[np.isin(semantic, (40, 44, 48, 72))] == 0)
+    assert np.all(instance[np.isin(semantic, (10, 50, 80))] > 0)
+    # Road, sidewalk, building and vegetation-like classes make up most of a street scan.
+    main = np.isin(semantic, (40, 44, 48, 50, 70, 71, 72)).mean()
+    assert main > 0.7
+
+
+def test_points_come_out_at_the_calibrated_beam_elevations(tiny_simulator):
+    sim, traj = tiny_simulator
+    points, _ = sim.scan(traj, 10)
+    elevation = np.degrees(np.arctan2(points[:, 2], np.linalg.norm(points[:, :2], axis=1)))
+    nominal = hdl64e_elevations()
+    gap = np.abs(elevation[:, None] - nominal[None]).min(axis=1)
+    assert np.percentile(gap, 99) < 0.01
+    assert len(np.unique(np.abs(elevation[:, None] - nominal[None]).argmin(axis=1))) >= 60
+
+
+def test_static_scan_lies_on_the_world_surfaces(tiny_scenario):
+    """With the car at rest and no calibration error, points mapped by the pose lie on the mesh."""
+    world, traj, _, _ = tiny_scenario
+    cfg = SimulationConfig(seed=0, vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0, beam_range_bias_m=0.0)
+    sim = LidarSimulator(world, lidar_model(cfg), seed=0)
+    pose = traj.scan_poses()[30]
+    still = Trajectory(np.array([0.0, 1.0]), np.stack([pose, pose]), np.array([0.5]))
+    points, _ = sim.scan(still, 0)
+    world_pts = points[:, :3] @ pose[:3, :3].T + pose[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(world.mesh.vertices), o3d.core.Tensor(world.mesh.faces))
+    dist = scene.compute_distance(o3d.core.Tensor(world_pts.astype(np.float32))).numpy()
+    assert np.percentile(dist, 95) < 0.05
+    assert np.median(dist) < 0.025
+
+
+def test_consecutive_scans_register_to_the_ground_truth_motion(tiny_simulator):
+    """Point-to-plane ICP between scans i and i+1 recovers inv(T_i) @ T_i+1 to a few cm."""
+    sim, traj = tiny_simulator
+    poses = traj.scan_poses()
+    for i in (60, 150):
+        clouds = []
+        for k in (i, i + 1):
+            pts, _ = sim.scan(traj, k)
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[:, :3].astype(np.float64)))
+            pc = pc.voxel_down_sample(0.3)
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
+            clouds.append(pc)
+        gt = np.linalg.inv(poses[i]) @ poses[i + 1]
+        init = np.eye(4)
+        init[:3, 3] = gt[:3, 3] + np.array([0.3, -0.2, 0.05])  # a rough constant-velocity guess
+        est = o3d.pipelines.registration.registration_icp(
+            clouds[1], clouds[0], 1.0, init,
+            o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=60),
+        ).transformation
+        err = np.linalg.inv(gt) @ est
+        assert np.linalg.norm(gt[:3, 3]) > 0.3, "the car should be moving here"
+        assert np.linalg.norm(err[:3, 3]) < 0.05, f"scan {i}: ICP off ground truth by {err[:3, 3]}"
+        angle = np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1)))
+        assert angle < 0.2

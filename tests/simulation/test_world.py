@@ -1,0 +1,74 @@
+"""The procedural city: streets kept clear, the route on the road, revisits of both kinds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from regrace_slam.config import SimulationConfig
+from regrace_slam.simulation.layout import PARKING, ROAD
+from regrace_slam.simulation.routes import PRESETS, grid_plan, time_lane_path
+from regrace_slam.simulation.trajectory import revisit_statistics
+from regrace_slam.simulation.world import BUILDING, build_world
+
+
+def _centroids(mesh, semantic):
+    tri = mesh.faces[mesh.semantic == semantic]
+    return mesh.vertices[tri].mean(axis=1)
+
+
+def test_buildings_and_trees_stay_off_the_street(tiny_scenario):
+    """Nothing stands on the carriageway; only tree crowns reach over it, well above a car."""
+    world, _, _, _ = tiny_scenario
+    for cls in (BUILDING, 70, 71, 51, 80):
+        centres = _centroids(world.mesh, cls)
+        assert len(centres) > 0, f"no triangles of class {cls}"
+        on_street = np.isin(world.layout.label_at(centres[:, :2]), (ROAD, PARKING))
+        low = centres[:, 2] - world.layout.height_at(centres[:, :2]) < 2.5
+        assert not np.any(on_street & low), f"class {cls}: {np.sum(on_street & low)} low triangles on the street"
+
+
+def test_route_drives_on_the_road(tiny_scenario):
+    world, traj, _, _ = tiny_scenario
+    poses = traj.scan_poses()
+    assert np.all(world.layout.label_at(poses[:, :2, 3]) == ROAD)
+    # The sensor rides 1.73 m above the road surface.
+    height = poses[:, 2, 3] - world.layout.height_at(poses[:, :2, 3])
+    np.testing.assert_allclose(height, 1.73, atol=0.05)
+
+
+def test_world_has_kitti_like_object_classes(tiny_scenario):
+    world, _, _, info = tiny_scenario
+    counts = world.counts
+    for kind in ("building", "tree", "pole", "sign", "car", "fence"):
+        assert counts.get(kind, 0) > 0, kind
+    # Every object carries its own instance id.
+    inst = world.mesh.instance[world.mesh.semantic == BUILDING]
+    assert len(np.unique(inst)) == counts["building"]
+    assert info["world"]["triangles"] == world.mesh.n_triangles
+
+
+def test_tiny_route_revisits_its_start(tiny_scenario):
+    _, traj, _, info = tiny_scenario
+    assert info["revisits"] >= 1
+    assert 150 <= len(traj.scan_times) <= 320
+
+
+def test_town_has_same_and_opposite_direction_revisits():
+    rng = np.random.default_rng(3)
+    preset = PRESETS["town"]
+    plan = grid_plan(preset, rng)
+    world = build_world(plan.roads, plan.bbox, rng)
+    traj = time_lane_path(plan.centreline, world.layout, preset.cruise_mps, rng)
+    stats = revisit_statistics(traj.scan_poses(), traj.scan_times)
+    assert 1000.0 <= traj.length <= 2000.0
+    assert stats["same_direction"] >= 1 and stats["opposite_direction"] >= 1
+
+
+def test_same_seed_same_world_other_seed_other_world():
+    from regrace_slam.simulation.generate import build_scenario
+
+    a = build_scenario(SimulationConfig(seed=5), route="tiny")[0].mesh
+    b = build_scenario(SimulationConfig(seed=5), route="tiny")[0].mesh
+    c = build_scenario(SimulationConfig(seed=6), route="tiny")[0].mesh
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.semantic, b.semantic)
+    assert a.vertices.shape != c.vertices.shape or not np.array_equal(a.vertices, c.vertices)
