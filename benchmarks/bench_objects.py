@@ -21,10 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from regrace_slam.config import ObjectConfig  # noqa: E402
+from regrace_slam.objects.assemble import objects_from_clusters  # noqa: E402
 from regrace_slam.objects.clustering import cluster_points  # noqa: E402
 from regrace_slam.objects.extractor import extract_objects  # noqa: E402
 from regrace_slam.objects.labelfree import extract_objects_labelfree, ground_mask  # noqa: E402
-from regrace_slam.objects.sampling import farthest_point_indices  # noqa: E402
+from regrace_slam.objects.sampling import farthest_point_indices, sample_indices  # noqa: E402
 from tests.objects.scenes import box, build_scene, cylinder, plane, sphere  # noqa: E402
 
 KITTI = REPO.parent / "shared" / "data" / "kitti"
@@ -109,6 +110,11 @@ def real_scan(frame: int = 94) -> np.ndarray | None:
     return centres.astype(np.float64)
 
 
+def object_voxels(points: np.ndarray, cluster: np.ndarray, cfg: ObjectConfig) -> list[np.ndarray]:
+    counts = np.bincount(cluster[cluster >= 0])
+    return [points[cluster == k].astype(np.float64) for k in np.flatnonzero(counts >= cfg.min_voxels)]
+
+
 def compare_clustering(points: np.ndarray, groups: np.ndarray | None, eps: float, repeats: int) -> None:
     import open3d as o3d
 
@@ -153,7 +159,16 @@ def main() -> None:
         cpu,
         f"{len(objs)} objects, {int((~excluded).sum())} object-class voxels",
     )
-    compare_clustering(submap.points[~excluded], submap.labels[~excluded], cfg.eps_m, r)
+    kept, kept_labels = submap.points[~excluded], submap.labels[~excluded]
+    cluster, wall, cpu = timed(lambda: cluster_points(kept, cfg.eps_m, cfg.min_samples, kept_labels), r)
+    row("  of which clustering", wall, cpu)
+    _, wall, cpu = timed(lambda: objects_from_clusters(kept, cluster, kept_labels, 0, cfg.min_voxels, cfg), r)
+    row("  of which centres, FPS and normals", wall, cpu)
+    _, wall, cpu = timed(
+        lambda: [sample_indices(o, cfg.points_per_object) for o in object_voxels(kept, cluster, cfg)], r
+    )
+    row("    of which FPS", wall, cpu)
+    compare_clustering(kept, kept_labels, cfg.eps_m, r)
 
     fused = fused_real_submap()
     if fused is None:

@@ -150,6 +150,10 @@ class BackendConfig(Section):
     gnc_loss: Literal["gm", "tls"] = "tls"
     gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 quantile of an inlier's cost")
     gnc_max_iterations: int = Field(100, ge=1)
+    # A batch of more than gnc_gate_min_loops unverified loops is first gated: loops whose cost at the
+    # current estimate exceeds gnc_gate_factor times the inlier threshold are rejected before GNC.
+    gnc_gate_min_loops: int = Field(50, ge=0)
+    gnc_gate_factor: float = Field(100.0, gt=1)
     gnc_inner_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations per GNC step")
     relinearize_threshold: float = Field(0.01, gt=0)
     relinearize_skip: int = Field(1, ge=1)

@@ -35,6 +35,12 @@ class LoopClosure:
     weight: float = 1.0
 
 
+def _chi2inv(probability: float, dof: int) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(probability, dof))
+
+
 def _pose3(T: np.ndarray) -> gtsam.Pose3:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -159,7 +165,8 @@ class PoseGraph:
         noise = gaussian_from_information(loop.information)
         if robust:
             noise = with_kernel(noise, self._kernel)
-        return gtsam.BetweenFactorPose3(loop.query_id, loop.candidate_id, _pose3(loop.T_query_candidate), noise)
+        T = _pose3(loop.T_query_candidate)
+        return gtsam.BetweenFactorPose3(loop.query_id, loop.candidate_id, T, noise)
 
     def remove_loop(self, handle: int) -> LoopClosure:
         """Take a loop out of the graph; it leaves the optimization at the next ``update()``."""
@@ -194,10 +201,7 @@ class PoseGraph:
                 self._fixed_slots[key] = slot
             else:
                 self._loop_slots[key] = slot
-        self._pending_factors = gtsam.NonlinearFactorGraph()
-        self._pending_values = gtsam.Values()
-        self._pending_slots, self._pending_removals = [], []
-        self._guess.clear()
+        self._clear_pending()
         for _ in range(self.cfg.extra_iterations):
             self._isam.update()
         self._estimate = self._isam.calculateEstimate()
@@ -205,21 +209,70 @@ class PoseGraph:
             return self.verify_loops()
         return []
 
+    def optimize_batch(self, max_iterations: int = 100) -> list[LoopClosure]:
+        """Commit everything added so far and solve the whole graph (loops with their kernel) with
+        Levenberg-Marquardt from the current estimate; iSAM2 restarts from that solution. For a
+        graph given all at once (a file, a re-run) where one iSAM2 step would not converge. Loops
+        are then verified as after ``update()``; returns the loops verification removed."""
+        if not self._node_ids:
+            return []
+        values = gtsam.Values(self._estimate)
+        values.insert(self._pending_values)
+        self._clear_pending()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        solution = gtsam.LevenbergMarquardtOptimizer(self.factor_graph(robust=True), values, params).optimize()
+        self._rebuild(solution)
+        if self.cfg.gnc_verification and self._unverified:
+            return self.verify_loops()
+        return []
+
+    def _clear_pending(self) -> None:
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._pending_slots, self._pending_removals = [], []
+        self._guess.clear()
+
+    def loop_costs(self, loops: list[LoopClosure] | None = None) -> np.ndarray:
+        """Each loop's plain least-squares cost 0.5 * r' Info r at the current estimate."""
+        loops = list(self._loops.values()) if loops is None else loops
+        return np.array([self._loop_factor(loop, robust=False).error(self._estimate) for loop in loops])
+
     def verify_loops(self) -> list[LoopClosure]:
-        """Re-solve the whole graph with graduated non-convexity (prior and odometry as known
-        inliers, loops with their plain Gaussian noise) and remove the loops whose weight falls to
-        zero. iSAM2 restarts from the GNC solution. Returns the removed loops."""
+        """Re-solve the whole graph with graduated non-convexity (gtsam's GncLMOptimizer, truncated
+        least squares by default; prior and odometry as known inliers, loops with their plain
+        Gaussian noise) and remove the loops whose weight falls to zero. iSAM2 restarts from the
+        GNC solution. Returns the removed loops.
+
+        When more than ``cfg.gnc_gate_min_loops`` loops await verification at once, loops whose cost
+        at the current estimate exceeds ``cfg.gnc_gate_factor`` times the inlier threshold are
+        rejected before GNC: each random long-range loop left in the graph adds fill-in to every
+        GNC step, and a batch of them makes GNC's dozens of solves prohibitively slow. A few new
+        loops (the incremental case) always go to GNC, however far the map has drifted."""
         if self._pending_slots or self._pending_removals:
             self.update_without_verification()
-        self._unverified.clear()
+        unverified, self._unverified = self._unverified, set()
         if not self._loops:
             return []
+        removed: list[LoopClosure] = []
+        threshold = 0.5 * _chi2inv(self.cfg.gnc_inlier_probability, 6)
+        if len(unverified) > self.cfg.gnc_gate_min_loops:
+            candidates = [self._loops[h] for h in unverified if h in self._loops]
+            costs = self.loop_costs(candidates)
+            for loop, cost in zip(candidates, costs, strict=True):
+                if cost > self.cfg.gnc_gate_factor * threshold:
+                    loop.weight = 0.0
+                    removed.append(self._loops.pop(loop.handle))
+                    self._loop_slots.pop(loop.handle, None)
         graph = gtsam.NonlinearFactorGraph()
         for factor in self._fixed:
             graph.add(factor)
         handles = list(self._loops)
         for h in handles:
             graph.add(self._loop_factor(self._loops[h], robust=False))
+        if not handles:
+            self._rebuild(self._estimate)
+            return removed
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(self.cfg.gnc_inner_iterations)
         params = gtsam.GncLMParams(lm)
@@ -227,10 +280,9 @@ class PoseGraph:
         params.setKnownInliers(list(range(len(self._fixed))))
         params.setMaxIterations(self.cfg.gnc_max_iterations)
         optimizer = gtsam.GncLMOptimizer(graph, self._estimate, params)
-        optimizer.setInlierCostThresholdsAtProbability(self.cfg.gnc_inlier_probability)
+        optimizer.setInlierCostThresholds(threshold)
         solution = optimizer.optimize()
         weights = np.asarray(optimizer.getWeights()).ravel()[len(self._fixed) :]
-        removed = []
         for h, w in zip(handles, weights, strict=True):
             self._loops[h].weight = float(w)
             if w < 0.5:

@@ -34,14 +34,28 @@ def _check_pair(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def _rotation_angles(rotations: np.ndarray) -> np.ndarray:
-    """Angle (rad) of each (..., 3, 3) rotation, clipped like the KITTI devkit against round-off."""
-    cos = 0.5 * (np.trace(rotations, axis1=-2, axis2=-1) - 1.0)
-    return np.arccos(np.clip(cos, -1.0, 1.0))
+    """Angle (rad) of each (..., 3, 3) rotation. atan2 of the antisymmetric and trace parts keeps
+    full precision at small angles, where the devkit's acos of the trace loses digits."""
+    R = rotations
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    vee = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), cos)
+
+
+def _inverse(poses: np.ndarray) -> np.ndarray:
+    """Rigid inverse (R^T, -R^T t), as evo takes it: pose files' rotations are orthonormal only to
+    the digits written, and a general matrix inverse would differ from evo in the last digits."""
+    inv = np.zeros_like(poses)
+    Rt = np.swapaxes(poses[..., :3, :3], -1, -2)
+    inv[..., :3, :3] = Rt
+    inv[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, poses[..., :3, 3])
+    inv[..., 3, 3] = 1.0
+    return inv
 
 
 def _relative(poses: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """inv(poses[i]) @ poses[j] for index arrays i, j."""
-    return np.linalg.inv(poses[i]) @ poses[j]
+    return _inverse(poses[i]) @ poses[j]
 
 
 @dataclass(frozen=True)
@@ -124,7 +138,7 @@ class RelativePoseErrors:
 def relative_errors(est: np.ndarray, gt: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and rotation (rad) of inv(gt_rel) @ est_rel for each index pair (i, j)."""
     i, j = pairs[:, 0], pairs[:, 1]
-    error = np.linalg.inv(_relative(gt, i, j)) @ _relative(est, i, j)
+    error = _inverse(_relative(gt, i, j)) @ _relative(est, i, j)
     return np.linalg.norm(error[:, :3, 3], axis=1), _rotation_angles(error[:, :3, :3])
 
 
@@ -154,7 +168,7 @@ def path_distances(poses: np.ndarray) -> np.ndarray:
 def to_camera_frame(poses_lidar: np.ndarray, Tr: np.ndarray) -> np.ndarray:
     """LiDAR-frame poses in KITTI's left-camera frame: P_cam = Tr @ T_velo @ inv(Tr)."""
     Tr = np.asarray(Tr, dtype=np.float64)
-    return Tr @ poses_lidar @ np.linalg.inv(Tr)
+    return Tr @ np.asarray(poses_lidar, dtype=np.float64) @ np.linalg.inv(Tr)
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ def objects_from_clusters(
     )
     centres /= voxel_counts[:, None]
 
-    # One compiled FPS call per object: FPS is sequential within an object and fpsample has no batch API.
+    # One compiled FPS call per object: FPS is sequential within an object and open3d has no batched FPS.
     picks = np.concatenate(
         [
             start + sample_indices(xyz[start : start + count], points_per_object)
@@ -69,17 +69,18 @@ def objects_from_clusters(
         ]
     )
     sampled = xyz[picks]
-    sampled_object = np.repeat(np.arange(n_objects), points_per_object)
+    # Padded objects repeat points: estimate each distinct point's normal once.
+    distinct, repeat = np.unique(picks, return_inverse=True)
     normals = object_normals(
-        sampled,
-        sampled_object,
+        xyz[distinct],
+        member_object[distinct],
         xyz,
         member_object,
         centres,
         cfg.normal_neighbours,
         cfg.normal_ambiguous_m,
         cfg.normal_flat_ratio,
-    )
+    )[repeat.ravel()]
 
     if labels is None:
         object_labels = np.zeros(n_objects, dtype=np.uint16)

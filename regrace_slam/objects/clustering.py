@@ -5,9 +5,9 @@ serves every class instead of one search per class.
 
 With ``min_samples <= 2`` every point that has a neighbour within ``eps`` is a core point, so DBSCAN is
 exactly the connected components of the ``eps``-radius graph (points with no neighbour are noise). That
-case, the reference setting, runs on a scipy k-d tree and sparse connected components, several times
-faster than the general DBSCAN of scikit-learn (see benchmarks/bench_objects.py); other values of
-``min_samples`` use scikit-learn's DBSCAN.
+case, the reference setting, runs on grid cells, a scipy k-d tree and sparse connected components,
+several times faster than the general DBSCAN of scikit-learn or open3d (see
+benchmarks/bench_objects.py); other values of ``min_samples`` use scikit-learn's DBSCAN.
 """
 
 from __future__ import annotations
@@ -33,15 +33,95 @@ def separate_groups(points: np.ndarray, groups: np.ndarray | None, eps: float) -
     return shifted
 
 
-def _components(xyz: np.ndarray, eps: float) -> np.ndarray:
+def _graph_components(n: int, edges: np.ndarray) -> np.ndarray:
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1].astype(np.int64)
+
+
+def _point_components(xyz: np.ndarray, eps: float) -> np.ndarray:
+    """Components of the eps-graph from every pair of points within eps (the plain way)."""
     n = xyz.shape[0]
     pairs = cKDTree(xyz).query_pairs(eps, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    degree = np.bincount(pairs.ravel(), minlength=n)
-    comp = comp.astype(np.int64)
-    comp[degree == 0] = NOISE
+    comp = _graph_components(n, pairs)
+    comp[np.bincount(pairs.ravel(), minlength=n) == 0] = NOISE
     return comp
+
+
+def _cell_components(xyz: np.ndarray, eps: float) -> np.ndarray | None:
+    """Components of the eps-graph, computed on grid cells instead of point pairs.
+
+    Cells of side eps / 2.5 are cliques (their diagonal is under eps). Two cells are joined for sure
+    when the bounding spheres of their points are within eps of each other, never when they are more
+    than eps apart; only the pairs in between that would join two different components are checked
+    point by point. Same result as ``_point_components``, with far fewer pairs (a 0.1 m voxel on a
+    wall has about 80 voxels within 0.5 m, a 0.2 m cell about 20 cells within range). None when the
+    points span too many cells to index."""
+    side = eps / 2.5
+    keys = np.floor(xyz / side).astype(np.int64)
+    keys -= keys.min(axis=0)
+    if keys.max() >= 1 << 21:
+        return None
+    packed = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+    _, cell, count = np.unique(packed, return_inverse=True, return_counts=True)
+    n_cells = count.shape[0]
+    centre = np.stack([np.bincount(cell, weights=xyz[:, a], minlength=n_cells) for a in range(3)], 1)
+    centre /= count[:, None]
+    radius = np.zeros(n_cells)
+    np.maximum.at(radius, cell, np.linalg.norm(xyz - centre[cell], axis=1))
+
+    pairs = cKDTree(centre).query_pairs(eps + 2.0 * float(radius.max()), output_type="ndarray")
+    a, b = pairs[:, 0], pairs[:, 1]
+    diff = centre[a] - centre[b]
+    gap2 = np.einsum("ij,ij->i", diff, diff)
+    reach = radius[a] + radius[b]
+    sure = (reach <= eps) & (gap2 <= (eps - reach) ** 2)
+    comp = _graph_components(n_cells, pairs[sure])
+    maybe = ~sure & (gap2 <= (eps + reach) ** 2) & (comp[a] != comp[b])
+    joined = _exact_cell_links(xyz, cell, count, pairs[maybe], eps)
+    if len(joined):
+        comp = _graph_components(int(comp.max()) + 1, comp[joined])[comp]
+    # Isolated points: alone in their cell and in their component.
+    cells_per_comp = np.bincount(comp, minlength=n_cells)
+    lonely = (count == 1) & (cells_per_comp[comp] == 1)
+    out = comp[cell]
+    out[lonely[cell]] = NOISE
+    return out
+
+
+def _exact_cell_links(
+    xyz: np.ndarray, cell: np.ndarray, count: np.ndarray, pairs: np.ndarray, eps: float
+) -> np.ndarray:
+    """The cell pairs among ``pairs`` with at least one point pair within eps."""
+    if len(pairs) == 0:
+        return pairs
+    order = np.argsort(cell, kind="stable")
+    start = np.concatenate(([0], np.cumsum(count)[:-1]))
+    na, nb = count[pairs[:, 0]], count[pairs[:, 1]]
+    links = []
+    # Chunks bound the memory of the expanded point pairs (cells of raw, unvoxelized points can be full).
+    budget = 4_000_000
+    sizes = na * nb
+    bounds = np.searchsorted(np.cumsum(sizes), np.arange(budget, sizes.sum() + budget, budget), side="right")
+    lo = 0
+    for hi in np.unique(np.append(bounds, len(pairs))):
+        hi = max(int(hi), lo + 1)
+        if lo >= len(pairs):
+            break
+        chunk = np.arange(lo, min(hi, len(pairs)))
+        k = sizes[chunk]
+        owner = np.repeat(chunk, k)
+        within = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k)
+        ia = order[start[pairs[owner, 0]] + within // nb[owner]]
+        ib = order[start[pairs[owner, 1]] + within % nb[owner]]
+        close = np.sum((xyz[ia] - xyz[ib]) ** 2, axis=1) <= eps * eps
+        links.append(np.unique(owner[close]))
+        lo = hi
+    return pairs[np.concatenate(links)] if links else pairs[:0]
+
+
+def _components(xyz: np.ndarray, eps: float) -> np.ndarray:
+    out = _cell_components(xyz, eps)
+    return _point_components(xyz, eps) if out is None else out
 
 
 def _dbscan(xyz: np.ndarray, eps: float, min_samples: int) -> np.ndarray:

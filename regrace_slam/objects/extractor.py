@@ -8,20 +8,13 @@ from regrace_slam.config import ObjectConfig
 from regrace_slam.errors import InputError
 from regrace_slam.objects.assemble import objects_from_clusters
 from regrace_slam.objects.clustering import cluster_points
+from regrace_slam.objects.labelfree import extract_objects_labelfree
 from regrace_slam.objects.types import SubmapObjects
+from regrace_slam.objects.validation import check_points
 from regrace_slam.submaps import Submap
 
-
-def check_points(points: np.ndarray, what: str) -> np.ndarray:
-    """``points`` as an (N, 3) array, or an InputError saying what is wrong with them."""
-    arr = np.asarray(points)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InputError(None, f"{what}: points must have shape (N, 3), got {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise InputError(None, f"{what}: points must be numeric, got {arr.dtype}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(None, f"{what}: {int(np.sum(~np.isfinite(arr).all(axis=1)))} points are not finite")
-    return arr
+# Both modes from one module: the label-free one lives in labelfree.py.
+__all__ = ["extract_objects", "extract_objects_labelfree"]
 
 
 def extract_objects(submap: Submap, cfg: ObjectConfig | None = None) -> SubmapObjects:

@@ -19,10 +19,11 @@ from scipy import ndimage
 from regrace_slam.config import ObjectConfig
 from regrace_slam.objects.assemble import empty_objects, objects_from_clusters
 from regrace_slam.objects.clustering import cluster_points
-from regrace_slam.objects.extractor import check_points
 from regrace_slam.objects.types import SubmapObjects
+from regrace_slam.objects.validation import check_points
 
 _CELL_QUANTILE = 0.1
+_MAX_CELLS = 50_000_000  # 7 km x 7 km at 1 m: far beyond any submap
 # Ridge on the local planes' slopes (in cell units): keeps a fit to a narrow strip of ground well posed.
 _SLOPE_RIDGE = 0.5
 
@@ -33,6 +34,11 @@ def _cell_lows(xyz: np.ndarray, cell_m: float):
     origin = ij.min(axis=0)
     ij -= origin
     shape = tuple(int(s) for s in ij.max(axis=0) + 1)
+    if shape[0] * shape[1] > _MAX_CELLS:
+        raise ValueError(
+            f"points span {shape[0] * cell_m:.0f} m x {shape[1] * cell_m:.0f} m: too wide for a ground grid "
+            f"of {cell_m} m cells (far outliers?)"
+        )
     cell = ij[:, 0] * shape[1] + ij[:, 1]
     # A low quantile of z per cell: sort by (cell, z) and pick inside each cell's run.
     order = np.lexsort((xyz[:, 2], cell))

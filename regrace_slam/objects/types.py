@@ -11,7 +11,8 @@ import numpy as np
 class SubmapObjects:
     """The objects of one submap, in the submap frame, in metres (not divided by the scale ``c``).
 
-    ``normals`` are unit vectors, each flipped to point away from its object's centre."""
+    ``normals`` are unit vectors, each flipped to point away from its object's centre (on flat objects
+    such as walls, where that is undefined, towards the submap origin: see objects/normals.py)."""
 
     submap_id: int
     centres: np.ndarray  # (M, 3) float32, mean of all the object's voxels

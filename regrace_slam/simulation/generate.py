@@ -56,7 +56,7 @@ def oncoming_traffic(traj: Trajectory, lane_offset: float, per_km: float, rng: n
     path = poses[:, :2, 3] + lane_offset * left
     s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
     k = max(int(per_km * s[-1] / 1000.0), 1)
-    meet = rng.uniform(t[0] + 3.0, t[-1], k)
+    meet = rng.uniform(t[0] + min(3.0, 0.3 * (t[-1] - t[0])), t[-1], k)
     speed = rng.uniform(7.0, 12.0, k)
     start = np.interp(meet, t, s) + speed * meet
     size = np.stack([rng.uniform(3.9, 4.9, k), rng.uniform(1.7, 1.9, k), rng.uniform(0.65, 0.85, k)], 1)

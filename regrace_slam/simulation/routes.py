@@ -43,7 +43,7 @@ PRESETS: dict[str, Preset] = {
     "town": Preset(
         "town", (4, 3), (70.0, 105.0),
         tuple(_loop(0, 0, 3, 2) + [(1, 0), (2, 0), (2, 1), (3, 1), (3, 0), (2, 0), (1, 0), (1, 1)]),
-        10.5,
+        11.5,
     ),
     # About KITTI 00's 3.7 km, with revisits of both kinds.
     "kitti-like": Preset(
@@ -118,7 +118,7 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
                 hw = rng.uniform(3.4, 4.6) if main else rng.uniform(2.8, 3.5)
                 road = Road(
                     points=np.c_[xy, height(xy)], half_width=hw, sidewalk=rng.uniform(1.6, 3.0),
-                    parking=bool(rng.random() < 0.6), trees=bool(rng.random() < 0.65),
+                    parking=bool(rng.random() < 0.45), trees=bool(rng.random() < 0.75),
                 )
                 edges[((i, j), (i + di, j + dj))] = (xy, road)
 

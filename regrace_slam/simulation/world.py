@@ -14,6 +14,7 @@ import numpy as np
 from regrace_slam.simulation.layout import (
     PARKING,
     PARKING_LANE_M,
+    ROAD,
     SIDEWALK,
     TERRAIN,
     GroundLayout,
@@ -114,6 +115,14 @@ class _Placer:
 
     def is_free(self, xy: np.ndarray) -> np.ndarray:
         return ~self.occupied[self._occ_index(xy)]
+
+    def clear_of_street(self, xy: np.ndarray, margin: float) -> np.ndarray:
+        """True where nothing within ``margin`` of ``xy`` (K, 2) is carriageway or parking lane."""
+        ok = np.ones(len(xy), dtype=bool)
+        for ang in np.arange(8) * np.pi / 4:
+            probe = xy + margin * np.array([np.cos(ang), np.sin(ang)])
+            ok &= ~np.isin(self.layout.label_at(probe), (ROAD, PARKING))
+        return ok & ~np.isin(self.layout.label_at(xy), (ROAD, PARKING))
 
     def occupy(self, xy: np.ndarray) -> None:
         self.occupied[self._occ_index(xy)] = True
@@ -229,6 +238,10 @@ class _Placer:
         k = max(int(length / 0.9), 2)
         t = np.linspace(0, 1, k)[:, None]
         pts = a + t * (b - a)
+        pts = pts[(self.layout.label_at(pts) == TERRAIN) & self.clear_of_street(pts, 1.3)]
+        k = len(pts)
+        if k < 2:
+            return
         hgt = self.rng.uniform(0.9, 2.2)
         centre = np.c_[pts + self.rng.normal(0, 0.15, pts.shape), np.full(k, z + hgt * 0.6)]
         radii = np.c_[self.rng.uniform(0.5, 0.8, (k, 2)), np.full(k, hgt * 0.6)]
@@ -243,13 +256,18 @@ class _Placer:
         k = max(int(length / 2.4), 1)
         t = np.linspace(0, 1, k + 1)[:, None]
         posts = a + t * (b - a)
+        valid = self.clear_of_street(posts, 0.3) & self.is_free(posts)
+        pair = valid[1:] & valid[:-1]  # panels only between two good posts
+        if not pair.any():
+            return
+        posts_used = posts[np.r_[pair, False] | np.r_[False, pair]]
         yaw = float(np.arctan2(*(b - a)[::-1]))
         hgt = self.rng.uniform(1.0, 2.0)
         inst = self.new_instance("fence")
         refl = self.rng.uniform(0.2, 0.5)
-        for p in posts:
+        for p in posts_used:
             self.box(p, z - 0.1, (0.09, 0.09, hgt + 0.1), yaw, FENCE, inst, refl)
-        mids = 0.5 * (posts[1:] + posts[:-1])
+        mids = (0.5 * (posts[1:] + posts[:-1]))[pair]
         seg = length / k
         if self.rng.random() < 0.4:
             for m in mids:
@@ -258,7 +276,7 @@ class _Placer:
             for m in mids:
                 for zr in (0.45 * hgt, 0.95 * hgt):
                     self.box(m, z + zr, (seg, 0.05, 0.07), yaw, FENCE, inst, refl)
-        self.occupy(posts)
+        self.occupy(posts_used)
 
     def pole(self, base: np.ndarray, toward_road: np.ndarray) -> None:
         inst = self.new_instance("pole")
@@ -355,7 +373,7 @@ def build_world(
                 if not park:
                     height = rng.uniform(4.0, 10.0) if rng.random() < 0.45 else rng.uniform(10.0, 26.0)
                     placed = p.building(front, tan * side, inward, width, rng.uniform(9.0, 20.0), height)
-                    if placed and setback > 1.2 and rng.random() < 0.8:  # a front garden hedge
+                    if placed and setback > 1.0 and rng.random() < 0.9:  # a front garden hedge
                         a = xy + inward * (front_off + 0.5) - tan * (width / 2 - 0.5)
                         p.hedge(a, a + tan * (width - 1.0), float(layout.surface_at(a[None])[0]))
                 if not placed:
@@ -383,7 +401,7 @@ def build_world(
                 q = q + rng.uniform(-1.0, 1.0, q.size)
                 xy, _, lf = _at(pts, s, t, q)
                 base = xy + side * lf * (road.edge + min(1.0, road.sidewalk * 0.4))
-                ok = np.isin(layout.label_at(base), (SIDEWALK, TERRAIN)) & p.is_free(base)
+                ok = p.clear_of_street(base, 0.6) & p.is_free(base)
                 ok &= rng.random(q.size) < 0.85
                 street_trees.append(np.c_[base[ok], layout.surface_at(base[ok])])
                 p.occupy(base[ok])
@@ -411,7 +429,7 @@ def build_world(
                     truck = rng.random() < 0.1
                     slot = rng.uniform(9.0, 11.0) if truck else rng.uniform(5.2, 6.8)
                     mid = q + slot / 2
-                    if mid < length and rng.random() < 0.6:
+                    if mid < length and rng.random() < 0.45:
                         xy, tan, lf = _at(pts, s, t, np.array([mid - slot / 2 + 0.3, mid, mid + slot / 2 - 0.3]))
                         cxy = xy + side * lf * (road.half_width + PARKING_LANE_M / 2 + 0.05)
                         if np.all(layout.label_at(cxy) == PARKING):
@@ -426,6 +444,7 @@ def build_world(
     gx, gy = np.meshgrid(np.arange(x0 + 2, x1 - 2, infill_spacing), np.arange(y0 + 2, y1 - 2, infill_spacing))
     cand = np.stack([gx.ravel(), gy.ravel()], 1) + rng.uniform(-0.45, 0.45, (gx.size, 2)) * infill_spacing
     ok = (layout.label_at(cand) == TERRAIN) & p.is_free(cand) & (rng.random(len(cand)) < 0.7)
+    ok &= p.clear_of_street(cand, 4.8)
     for d in ((2.0, 0), (-2.0, 0), (0, 2.0), (0, -2.0)):
         ok &= p.is_free(cand + np.array(d))
     cand = cand[ok]

@@ -1,8 +1,10 @@
-"""Per-submap object files (compressed numpy), so that clustering runs once per sequence, not per epoch.
+"""A training cache per sequence: the objects of every submap (the object stage's compressed files),
+so that clustering runs once per sequence, not once per epoch.
 
-Layout of one sequence's cache folder: ``index.npz`` (submap ids, poses T_world_submap, timestamps,
-the settings the objects were built with) and ``submap_NNNNNN.npz`` per submap. The index is written
-last, so a folder without one is an unfinished cache and is rebuilt.
+Layout of one sequence's cache folder: ``objects/NNNNNN.npz`` (``regrace_slam.objects.cache``) and
+``index.npz`` (submap ids, poses T_world_submap, timestamps, a fingerprint of the sequence and the
+settings). The index is written last: a folder without an up-to-date one is rebuilt, reusing the
+object files that match the object configuration.
 """
 
 from __future__ import annotations
@@ -18,44 +20,11 @@ import numpy as np
 from regrace_slam.config import Config
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import atomic_path
+from regrace_slam.objects.cache import ObjectCache, load_objects
 from regrace_slam.objects.types import SubmapObjects
 
 INDEX_FILE = "index.npz"
-
-
-def submap_file(cache_dir: Path, submap_id: int) -> Path:
-    return cache_dir / f"submap_{submap_id:06d}.npz"
-
-
-def save_objects(path: str | Path, objects: SubmapObjects) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(
-            fh,
-            submap_id=np.int64(objects.submap_id),
-            centres=objects.centres.astype(np.float32),
-            points=objects.points.astype(np.float32),
-            normals=objects.normals.astype(np.float32),
-            labels=objects.labels.astype(np.uint16),
-            voxel_counts=objects.voxel_counts.astype(np.int64),
-        )
-
-
-def load_objects(path: str | Path) -> SubmapObjects:
-    path = Path(path)
-    try:
-        with np.load(path) as f:
-            return SubmapObjects(
-                submap_id=int(f["submap_id"]),
-                centres=f["centres"],
-                points=f["points"],
-                normals=f["normals"],
-                labels=f["labels"],
-                voxel_counts=f["voxel_counts"],
-            )
-    except FileNotFoundError:
-        raise InputError(path, "cached object file not found (delete the cache folder to rebuild)") from None
-    except (OSError, KeyError, ValueError) as err:
-        raise InputError(path, f"unreadable cached object file ({err})") from None
+OBJECTS_DIR = "objects"
 
 
 @dataclass
@@ -67,6 +36,7 @@ class CachedSequence:
     submap_ids: np.ndarray  # (S,) int64
     poses: np.ndarray  # (S, 4, 4)
     timestamps: np.ndarray  # (S,)
+    files: list[str]  # object file of each submap, relative to cache_dir
 
     def __len__(self) -> int:
         return int(self.submap_ids.shape[0])
@@ -76,11 +46,17 @@ class CachedSequence:
         return self.poses[:, :3, 3]
 
     def objects(self, k: int) -> SubmapObjects:
-        return load_objects(submap_file(self.cache_dir, int(self.submap_ids[k])))
+        return load_objects(self.cache_dir / self.files[k])
 
 
 def write_index(
-    cache_dir: Path, name: str, submap_ids, poses, timestamps, fingerprint: str
+    cache_dir: Path,
+    name: str,
+    submap_ids: np.ndarray | list[int],
+    poses: np.ndarray | list[np.ndarray],
+    timestamps: np.ndarray | list[float],
+    files: list[str],
+    fingerprint: str,
 ) -> CachedSequence:
     with atomic_path(cache_dir / INDEX_FILE) as tmp, open(tmp, "wb") as fh:
         np.savez(
@@ -89,6 +65,7 @@ def write_index(
             submap_ids=np.asarray(submap_ids, np.int64),
             poses=np.asarray(poses, np.float64).reshape(-1, 4, 4),
             timestamps=np.asarray(timestamps, np.float64),
+            files=np.asarray(files, dtype=np.str_),
             fingerprint=np.str_(fingerprint),
         )
     return read_index(cache_dir)
@@ -99,7 +76,12 @@ def read_index(cache_dir: Path) -> CachedSequence:
     try:
         with np.load(path) as f:
             return CachedSequence(
-                str(f["name"]), cache_dir, f["submap_ids"], f["poses"].reshape(-1, 4, 4), f["timestamps"]
+                str(f["name"]),
+                cache_dir,
+                f["submap_ids"],
+                f["poses"].reshape(-1, 4, 4),
+                f["timestamps"],
+                [str(x) for x in f["files"]],
             )
     except (OSError, KeyError, ValueError) as err:
         raise InputError(path, f"unreadable cache index ({err})") from None
@@ -142,9 +124,11 @@ def build_sequence_cache(
     positions to tell positives from negatives), or read back when an up-to-date cache exists.
 
     Submaps start every ``cfg.training.submap_stride_m`` metres so that neighbouring submaps (the
-    positives) exist along the whole route. ``progress(done, total)`` is called per scan."""
+    positives) exist along the whole route. Sequences without labels use the label-free objects (the
+    network never sees labels). ``progress(done, total)`` is called per scan."""
     from regrace_slam.io.kitti import KittiSequence
     from regrace_slam.objects.extractor import extract_objects
+    from regrace_slam.objects.labelfree import extract_objects_labelfree
     from regrace_slam.submaps import build_submaps
 
     seq_dir, cache_dir = Path(seq_dir), Path(cache_dir)
@@ -154,10 +138,10 @@ def build_sequence_cache(
     sequence = KittiSequence(seq_dir, labels=cfg.input.labels, predicted_dir=cfg.input.predicted_dir)
     if sequence.gt_poses is None:
         raise InputError(seq_dir, "training needs ground-truth poses (poses.txt or ../../poses/NAME.txt)")
-    if not sequence.has_labels:
-        raise InputError(seq_dir, "training needs semantic labels (labels/ or predictions)")
+    mode = "semantic" if sequence.has_labels else "labelfree"
+    objects = ObjectCache(cache_dir / OBJECTS_DIR, cfg.objects, mode)
     submap_cfg = cfg.submaps.model_copy(update={"stride_m": cfg.training.submap_stride_m})
-    ids, poses, times = [], [], []
+    ids, poses, times, files = [], [], [], []
     done = 0
 
     def tick(n: int) -> None:
@@ -166,11 +150,17 @@ def build_sequence_cache(
         if progress:
             progress(done, len(sequence))
 
+    def extract(submap) -> SubmapObjects:
+        if mode == "semantic":
+            return extract_objects(submap, cfg.objects)
+        return extract_objects_labelfree(submap.points, cfg.objects, submap.id)
+
     for submap in build_submaps(sequence, sequence.gt_poses, submap_cfg, progress=tick):
-        save_objects(submap_file(cache_dir, submap.id), extract_objects(submap, cfg.objects))
+        objects.get(submap.id, lambda submap=submap: extract(submap))
         ids.append(submap.id)
         poses.append(submap.pose)
         times.append(submap.timestamp)
+        files.append(str(objects.path(submap.id).relative_to(cache_dir)))
     if not ids:
         raise InputError(seq_dir, "the sequence is too short to build a single submap")
-    return write_index(cache_dir, sequence.name, ids, poses, times, fingerprint)
+    return write_index(cache_dir, sequence.name, ids, poses, times, files, fingerprint)

@@ -64,12 +64,8 @@ def _ellipsoid(rng: np.random.Generator, n: int, radii: np.ndarray) -> tuple[np.
     return pts, normals / np.linalg.norm(normals, axis=1, keepdims=True)
 
 
-def random_object(
-    rng: np.random.Generator, points: int, noise_m: float = 0.02
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """(points (P, 3) about the origin, unit normals (P, 3), raw label) of a random shape."""
+def _random_shape(rng: np.random.Generator, dense: int, noise_m: float) -> tuple[np.ndarray, np.ndarray, int]:
     kind = int(rng.integers(3))
-    dense = 4 * points
     if kind == 0:
         pts, normals = _box(rng, dense, rng.uniform([1.5, 1.5, 1.0], [8.0, 6.0, 6.0]))
         label = 50
@@ -80,9 +76,20 @@ def random_object(
         pts, normals = _ellipsoid(rng, dense, rng.uniform([1.0, 1.0, 0.8], [3.0, 2.5, 2.0]))
         label = 10
     pts = pts + rng.normal(scale=noise_m, size=pts.shape)
-    pts -= pts.mean(0)
-    order = farthest_point_sample(torch.from_numpy(pts)[None], points)[0].numpy()
-    return pts[order], normals[order], label
+    return pts - pts.mean(0), normals, label
+
+
+def random_objects(
+    rng: np.random.Generator, count: int, points: int, noise_m: float = 0.02
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``count`` random shapes about the origin: points (count, P, 3) in farthest-point order, unit
+    normals (count, P, 3), raw labels (count,)."""
+    shapes = [_random_shape(rng, 4 * points, noise_m) for _ in range(count)]
+    pts = np.stack([s[0] for s in shapes])
+    normals = np.stack([s[1] for s in shapes])
+    order = farthest_point_sample(torch.from_numpy(pts), points).numpy()[..., None]
+    labels = np.array([s[2] for s in shapes], dtype=np.uint16)
+    return np.take_along_axis(pts, order, 1), np.take_along_axis(normals, order, 1), labels
 
 
 @dataclass
@@ -109,12 +116,10 @@ def synthetic_sequence(
     world_centres = np.column_stack(
         [anchor + rng.uniform(-spread_m, spread_m, size=(num_objects, 2)), rng.uniform(0.5, 3.0, num_objects)]
     )
-    shapes = [random_object(rng, points_per_object) for _ in range(num_objects)]
-    yaw = rng.uniform(0, 2 * np.pi, num_objects)
-    world_points = np.stack([s[0] @ rotation_z(a).T for s, a in zip(shapes, yaw, strict=True)])
-    world_points += world_centres[:, None, :]
-    world_normals = np.stack([s[1] @ rotation_z(a).T for s, a in zip(shapes, yaw, strict=True)])
-    labels = np.array([s[2] for s in shapes], dtype=np.uint16)
+    shape_points, shape_normals, labels = random_objects(rng, num_objects, points_per_object)
+    yaw = np.stack([rotation_z(a) for a in rng.uniform(0, 2 * np.pi, num_objects)])
+    world_points = np.einsum("mij,mpj->mpi", yaw, shape_points) + world_centres[:, None, :]
+    world_normals = np.einsum("mij,mpj->mpi", yaw, shape_normals)
 
     heading = np.arctan2(*np.gradient(route, axis=0)[:, ::-1].T)
     steps = np.linalg.norm(np.diff(route, axis=0), axis=1)

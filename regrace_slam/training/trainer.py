@@ -24,9 +24,9 @@ from regrace_slam.model.batching import collate
 from regrace_slam.model.describe import describe
 from regrace_slam.model.network import RegraceNet, SimilarityHead
 from regrace_slam.model.weights import save_weights
+from regrace_slam.objects.scale import global_scale
 from regrace_slam.training.dataset import PlaceSet, epoch_batches, training_queries
 from regrace_slam.training.losses import batch_hard_triplet_loss, similarity_bce_loss
-from regrace_slam.training.scale import global_scale
 from regrace_slam.training.synthetic import rotation_z
 from regrace_slam.training.validation import place_recognition_recall
 

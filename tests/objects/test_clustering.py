@@ -66,3 +66,21 @@ def test_empty_and_isolated_points():
     assert cluster_points(np.zeros((0, 3)), 0.5, 2).shape == (0,)
     far = np.arange(5)[:, None] * np.array([[10.0, 0, 0]])
     assert np.all(cluster_points(far, 0.5, 2) == NOISE)
+
+
+@pytest.mark.parametrize("gap", [0.45, 0.499, 0.501, 0.55, 0.9])
+def test_cell_shortcut_is_exact_across_gaps_near_eps(gap):
+    """Two voxelized walls a gap apart (the pairs the cell test cannot decide), and raw dense points."""
+    from regrace_slam.objects.clustering import _cell_components, _point_components
+
+    rng = np.random.default_rng(int(gap * 1000))
+    g = np.mgrid[0:40, 0:30].reshape(2, -1).T * 0.1
+    wall_a = np.column_stack([g[:, 0], np.zeros(len(g)), g[:, 1]]) + rng.normal(0, 0.01, (len(g), 3))
+    wall_b = wall_a + [3.9 + gap, 0.0, 0.0]  # wall_a spans 3.9 m (plus noise) along x
+    wall_b[:, 1] += rng.normal(0, 0.01, len(g))
+    dense = rng.normal(0, 0.3, (3000, 3)) + [0.0, 5.0, 0.0]  # many points per cell
+    pts = np.concatenate([wall_a, wall_b, dense, rng.random((200, 3)) * 20])
+    ref = _point_components(pts, 0.5)
+    ours = _cell_components(pts, 0.5)
+    assert same_partition(ours, ref)
+    assert same_partition(ours, DBSCAN(eps=0.5, min_samples=2).fit_predict(pts))

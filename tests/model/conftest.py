@@ -1,0 +1,25 @@
+"""Generated objects and submaps for the network tests, and one torch thread (these tests run beside
+other CPU-heavy processes, where extra threads only add contention)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from regrace_slam.training.synthetic import synthetic_sequence
+
+
+@pytest.fixture(autouse=True)
+def single_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def street():
+    """Submaps every 2 m along a 120 m street lined with 70 random objects of 1024 points."""
+    route = np.column_stack([np.linspace(0.0, 120.0, 61), np.zeros(61)])
+    return synthetic_sequence(3, route, num_objects=70, points_per_object=1024)
