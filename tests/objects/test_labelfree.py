@@ -82,3 +82,18 @@ def test_real_scan_finds_parked_cars_and_a_pole(real_scan_voxels):
     assert np.all(objs.voxel_counts >= 20)
     # The submap default (800 voxels) keeps only the largest things of a single scan.
     assert 0 < np.sum(objs.voxel_counts >= ObjectConfig().labelfree_min_voxels) < len(cars)
+
+
+def test_real_scan_objects_barely_depend_on_the_heading(real_scan_voxels):
+    # The ground grid is axis-aligned, so a rotation about z moves a few voxels near the ground
+    # threshold across it; the objects themselves stay put.
+    cfg = ObjectConfig()
+    before = extract_objects_labelfree(real_scan_voxels, cfg, min_voxels=100)
+    yaw = np.deg2rad(37.0)
+    rot = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    after = extract_objects_labelfree(real_scan_voxels @ rot.T, cfg, min_voxels=100)
+    assert abs(len(after) - len(before)) <= 2
+    dist, idx = cKDTree(after.centres).query(before.centres @ rot.T)
+    assert np.mean(dist < 0.3) > 0.9
+    ratio = after.voxel_counts[idx] / before.voxel_counts
+    assert np.mean(np.abs(ratio - 1) < 0.15) > 0.9
