@@ -61,7 +61,9 @@ def _prepare(sequence_dir: Path, config_file: Path | None, weights: Path | None,
         raise InputError(sequence_dir, "not a KITTI sequence folder (no velodyne/ inside)")
     sequence = KittiSequence(sequence_dir, labels=cfg.input.labels, predicted_dir=cfg.input.predicted_dir)
     if sequence.gt_poses is None:
-        raise InputError(sequence_dir, "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt)")
+        raise InputError(
+            sequence_dir, "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt)"
+        )
     describer = Describer(load_model(cfg.model))
     task = progress.add_task("submaps", total=len(sequence))
     subs = build_evaluation_submaps(
@@ -105,9 +107,11 @@ def place_recognition(
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "place_recognition.json", result)
     plot_precision_recall(
-        {f"{name} {d:g} m": variant[d] for name, variant in (("embedding", run.embedding),
-                                                              ("consistency", run.consistency))
-         for d in RADII_M},
+        {
+            f"{name} {d:g} m": variant[d]
+            for name, variant in (("embedding", run.embedding), ("consistency", run.consistency))
+            for d in RADII_M
+        },
         out / "precision_recall.png",
         title=f"{Path(sequence.root).name}: {run.queries} queries",
     )
@@ -116,8 +120,14 @@ def place_recognition(
         table.add_column(col, justify="right")
     for name, variant in (("embedding", run.embedding), ("consistency", run.consistency)):
         for d, m in variant.items():
-            table.add_row(name, f"{d:g} m", f"{m.recall_at_1:.3f}", f"{m.recall_at_5:.3f}", f"{m.f1_max:.3f}",
-                          str(m.counts["revisit_queries"]))
+            table.add_row(
+                name,
+                f"{d:g} m",
+                f"{m.recall_at_1:.3f}",
+                f"{m.recall_at_5:.3f}",
+                f"{m.f1_max:.3f}",
+                str(m.counts["revisit_queries"]),
+            )
     console.print(table)
     console.print(f"wrote {out / 'place_recognition.json'} and {out / 'precision_recall.png'}")
     return result
@@ -160,7 +170,9 @@ def registration(
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "registration.json", result)
     plot_success_vs_distance(
-        run.distances, run.success, out / "registration_success.png",
+        run.distances,
+        run.success,
+        out / "registration_success.png",
         title=f"{Path(sequence.root).name}: {len(run.pairs)} pairs",
     )
     m = run.metrics
@@ -173,8 +185,9 @@ def registration(
 
 
 def register(app: typer.Typer) -> None:
-    evaluate = typer.Typer(help="Loop-closure evaluation against ground truth (the paper's protocols).",
-                           no_args_is_help=True)
+    evaluate = typer.Typer(
+        help="Loop-closure evaluation against ground truth (the paper's protocols).", no_args_is_help=True
+    )
     app.add_typer(evaluate, name="evaluate")
 
     seq_arg = typer.Argument(..., help="KITTI sequence folder with ground-truth poses")
@@ -202,8 +215,11 @@ def register(app: typer.Typer) -> None:
         weights: Path = w_opt,
         stride: float = stride_opt,
         min_gap: float = typer.Option(
-            None, "--min-gap", min=0.0, help="seconds between a pair's submaps (default: the loop time "
-            "exclusion, i.e. revisits; 0: every pair within 20 m)"
+            None,
+            "--min-gap",
+            min=0.0,
+            help="seconds between a pair's submaps (default: the loop time "
+            "exclusion, i.e. revisits; 0: every pair within 20 m)",
         ),
         max_pairs: int = typer.Option(None, "--max-pairs", min=1, help="register a random subset of pairs"),
     ) -> None:

@@ -32,7 +32,9 @@ def register(app: typer.Typer) -> None:
             None, "--calib", help="calib.txt with the Tr: line for --trajectory (default: found beside it)"
         ),
         seed: int = typer.Option(None, "--seed", help="random seed (default: simulation.seed)"),
-        sequence: str = typer.Option(None, "--sequence", help="sequence name XX (default: simulation.sequence)"),
+        sequence: str = typer.Option(
+            None, "--sequence", help="sequence name XX (default: simulation.sequence)"
+        ),
         scans: int = typer.Option(None, "--scans", min=1, help="stop after this many scans"),
         config: Path = typer.Option(None, "--config", help="YAML configuration over the defaults"),
     ) -> None:

@@ -84,30 +84,49 @@ def main() -> None:
         for cid in retrieval.ids:
             entry = detector._entries[int(cid)]
             m = mutual_nearest_neighbours(q_desc.object_features, entry.features)
-            r = ransac_rigid(entry.centres[m[:, 1]], q_objects.centres[m[:, 0]], cfg.ransac_iterations,
-                             cfg.ransac_sample, cfg.edge_ratio, cfg.inlier_m, cfg.seed)
-            consistency_score(q_objects.centres[m[r.inliers, 0]], entry.centres[m[r.inliers, 1]],
-                              cfg.consistency_tolerance_m)
+            r = ransac_rigid(
+                entry.centres[m[:, 1]],
+                q_objects.centres[m[:, 0]],
+                cfg.ransac_iterations,
+                cfg.ransac_sample,
+                cfg.edge_ratio,
+                cfg.inlier_m,
+                cfg.seed,
+            )
+            consistency_score(
+                q_objects.centres[m[r.inliers, 0]],
+                entry.centres[m[r.inliers, 1]],
+                cfg.consistency_tolerance_m,
+            )
         t_rerank_loop.append(time.perf_counter() - t4)
 
     ms = lambda xs: 1e3 * float(np.median(xs))  # noqa: E731
     total = ms(np.add(t_rerank, t_reg))
     cpu_total = ms(np.add(cpu_rerank, cpu_reg))
     load = os.getloadavg()[0]
-    print(f"queries {args.queries}, objects per submap {np.mean(n_obj):.1f}, candidates {cfg.top_k}, "
-          f"RANSAC samples {cfg.ransac_iterations} per candidate; picked a true revisit "
-          f"{correct}/{args.queries}")
-    print(f"machine: {os.cpu_count()} CPUs, load average {load:.2f} (wall times include waiting for a CPU; "
-          "CPU times are this process's, all threads)")
+    print(
+        f"queries {args.queries}, objects per submap {np.mean(n_obj):.1f}, candidates {cfg.top_k}, "
+        f"RANSAC samples {cfg.ransac_iterations} per candidate; picked a true revisit "
+        f"{correct}/{args.queries}"
+    )
+    print(
+        f"machine: {os.cpu_count()} CPUs, load average {load:.2f} (wall times include waiting for a CPU; "
+        "CPU times are this process's, all threads)"
+    )
     print("median per query                    wall ms    CPU ms")
     print(f"retrieval (top-{cfg.top_k} of {args.database})       {ms(t_retr):8.2f}")
     print(f"re-ranking, batched RANSAC         {ms(t_rerank):8.2f}  {ms(cpu_rerank):8.2f}")
-    print(f"re-ranking, one RANSAC per cand.   {ms(t_rerank_loop):8.2f}            "
-          f"(batch is {ms(t_rerank_loop) / ms(t_rerank):.2f}x faster)")
+    print(
+        f"re-ranking, one RANSAC per cand.   {ms(t_rerank_loop):8.2f}            "
+        f"(batch is {ms(t_rerank_loop) / ms(t_rerank):.2f}x faster)"
+    )
     print(f"registration (ICP, inlier objects) {ms(t_reg):8.2f}  {ms(cpu_reg):8.2f}")
     print(f"re-ranking + registration          {total:8.2f}  {cpu_total:8.2f}")
-    print(f"ratio to the 100 ms budget: wall {total / 100.0:.2f}, CPU {cpu_total / 100.0:.2f} "
-          f"(p90 wall {1e3 * np.percentile(np.add(t_rerank, t_reg), 90):.1f} ms)")
+    print(
+        f"ratio to the 100 ms budget: wall {total / 100.0:.2f}, CPU {cpu_total / 100.0:.2f} "
+        f"(p90 wall {1e3 * np.percentile(np.add(t_rerank, t_reg), 90):.1f} ms)"
+    )
+
 
 if __name__ == "__main__":
     main()

@@ -41,7 +41,8 @@ def time_stages(cfg: SimulationConfig, preset: str | None, poses: Path | None, n
         sim.finish(raw)
         t_cast += b - a
         t_finish += time.perf_counter() - b
-    return {"world_s": t_world, "cast_s": t_cast / n, "finish_s": t_finish / n, "triangles": world.mesh.n_triangles}
+    return {"world_s": t_world, "cast_s": t_cast / n, "finish_s": t_finish / n,
+            "triangles": world.mesh.n_triangles}
 
 
 def kiss_icp_drift(seq: KittiSequence, max_scans: int | None = None) -> dict:
@@ -128,15 +129,17 @@ def main() -> None:
         print(f"[{name}] generated {res.n_scans} scans in {gen:.1f} s: {gen / res.n_scans:.3f} s per scan "
               f"(including world building and writing)")
     info = json.loads((root / "world.json").read_text())
-    print(f"[{name}] route {info['route_length_m']:.0f} m, {info['scans']} scans, {info['revisits']} revisits "
-          f"({info['same_direction']} same, {info['opposite_direction']} opposite direction); "
+    print(f"[{name}] route {info['route_length_m']:.0f} m, {info['scans']} scans, "
+          f"{info['revisits']} revisits ({info['same_direction']} same, "
+          f"{info['opposite_direction']} opposite direction); "
           f"points per scan {info['points_per_scan']}")
     fr = sorted(info["label_fractions"].items(), key=lambda kv: -kv[1])
     print(f"[{name}] label fractions: " + ", ".join(f"{RAW_NAMES.get(int(k), k)} {v:.3f}" for k, v in fr))
 
     st = time_stages(cfg, preset, args.kitti_poses)
-    print(f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: cast {st['cast_s']:.3f} s, "
-          f"noise+labels {st['finish_s']:.3f} s (overlapped with the next cast when generating)")
+    print(f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: "
+          f"cast {st['cast_s']:.3f} s, noise+labels {st['finish_s']:.3f} s "
+          f"(overlapped with the next cast when generating)")
 
     seq = KittiSequence(root)
     counts = objects_per_submap(seq)
@@ -144,8 +147,9 @@ def main() -> None:
           f"mean {np.mean(counts):.1f}")
     d = kiss_icp_drift(seq, args.scans)
     print(f"[{name}] KISS-ICP (default config) over {d['scans']} scans / {d['length_m']:.0f} m: "
-          f"t_err {d['t_err_pct']:.2f} %, r_err {d['r_err_deg_per_100m']:.3f} deg/100 m, ATE {d['ate_rmse_m']:.2f} m, "
-          f"end error {d['end_error_m']:.2f} m, {d['kiss_s_per_scan']:.3f} s per scan")
+          f"t_err {d['t_err_pct']:.2f} %, r_err {d['r_err_deg_per_100m']:.3f} deg/100 m, "
+          f"ATE {d['ate_rmse_m']:.2f} m, end error {d['end_error_m']:.2f} m, "
+          f"{d['kiss_s_per_scan']:.3f} s per scan")
     print(f"[{name}] KITTI t_err within the real range 0.3-2 %: {0.3 <= d['t_err_pct'] <= 2.0}")
 
 

@@ -142,8 +142,8 @@ class BackendConfig(Section):
     odometry_scale_with_distance: bool = False
     odometry_reference_m: float = Field(5.0, gt=0)
     odometry_min_distance_m: float = Field(0.5, gt=0)
-    # Kernel on loop factors; its parameter is in whitened units (standard deviations).
-    robust_kernel: Literal["none", "cauchy", "huber", "dcs", "geman_mcclure"] = "cauchy"
+    # Kernel on loop factors; its parameter is in whitened units (for DCS: Phi of Agarwal et al. 2013).
+    robust_kernel: Literal["none", "cauchy", "huber", "dcs", "geman_mcclure"] = "dcs"
     kernel_parameter: float = Field(1.0, gt=0)
     # Re-solve with GNC after each update that brought new loops and drop loops whose weight is zero.
     gnc_verification: bool = True

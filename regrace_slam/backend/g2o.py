@@ -39,21 +39,36 @@ class G2oGraph:
         return int(min(self.initial.keys()))
 
 
-def _dimension(path: Path) -> bool:
-    """True for a 3D (SE3) file, False for 2D (SE2); InputError for anything else or a mix."""
+def _scan(path: Path) -> bool:
+    """Check the file's tags and vertex references; True for 3D (SE3), False for 2D (SE2)."""
     tags: set[str] = set()
+    vertices: set[int] = set()
+    endpoints: dict[int, int] = {}  # vertex id -> first line that refers to it
     with open(path, errors="replace") as fh:
-        for line in fh:
-            token = line.split(maxsplit=1)
-            if token:
-                tags.add(token[0])
+        for number, line in enumerate(fh, start=1):
+            token = line.split()
+            if not token:
+                continue
+            tags.add(token[0])
+            try:
+                if token[0] in ("VERTEX_SE2", "VERTEX_SE3:QUAT"):
+                    vertices.add(int(token[1]))
+                elif token[0] in ("EDGE_SE2", "EDGE_SE3:QUAT"):
+                    for v in (int(token[1]), int(token[2])):
+                        endpoints.setdefault(v, number)
+            except (IndexError, ValueError):
+                raise InputError(path, f"line {number}: malformed {token[0]} line") from None
     known3, known2 = tags & set(_TAGS_3D), tags & set(_TAGS_2D)
     if known3 and known2:
         raise InputError(path, "mixes 2D (SE2) and 3D (SE3:QUAT) vertices or edges")
     if not known3 and not known2:
-        raise InputError(path, "no VERTEX_SE2/EDGE_SE2 or VERTEX_SE3:QUAT/EDGE_SE3:QUAT lines: not a g2o pose graph")
+        raise InputError(path, "no SE2 or SE3:QUAT vertex or edge lines: not a g2o pose graph")
     if "EDGE_SE3:QUAT" not in tags and "EDGE_SE2" not in tags:
         raise InputError(path, "the pose graph has no edges")
+    undefined = sorted((line, v) for v, line in endpoints.items() if v not in vertices)
+    if undefined:
+        line, v = undefined[0]
+        raise InputError(path, f"line {line}: edge refers to vertex {v}, which the file does not define")
     return bool(known3)
 
 
@@ -62,18 +77,13 @@ def read_g2o(path: str | Path) -> G2oGraph:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "g2o file not found")
-    is3d = _dimension(path)
+    is3d = _scan(path)
     try:
         graph, initial = gtsam.readG2o(str(path), is3d)
     except RuntimeError as err:
         raise InputError(path, f"malformed g2o file ({err})") from None
     if graph.size() == 0:
         raise InputError(path, "no edges could be read")
-    keys = set(initial.keys())
-    for i in range(graph.size()):
-        missing = [k for k in graph.at(i).keys() if k not in keys]
-        if missing:
-            raise InputError(path, f"edge {i} refers to vertex {missing[0]}, which the file does not define")
     return G2oGraph(path, is3d, graph, initial)
 
 
@@ -95,7 +105,17 @@ def chordal_initialization(problem: G2oGraph) -> gtsam.Values:
     graph = with_prior(problem)
     if problem.is3d:
         return gtsam.InitializePose3.initialize(graph)
-    return gtsam.lago.initialize(graph)
+    # LAGO takes diagonal noise only: give it each edge's marginal sigmas.
+    diagonal = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        sigmas = np.sqrt(np.diag(base_noise(f.noiseModel()).covariance()))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        if isinstance(f, gtsam.BetweenFactorPose2):
+            diagonal.add(gtsam.BetweenFactorPose2(*f.keys(), f.measured(), noise))
+        else:
+            diagonal.add(gtsam.PriorFactorPose2(f.keys()[0], f.prior(), noise))
+    return gtsam.lago.initialize(diagonal)
 
 
 def solve_batch(
@@ -120,10 +140,9 @@ def write_g2o(path: str | Path, graph: gtsam.NonlinearFactorGraph, values: gtsam
         factor = graph.at(i)
         if factor is None:
             continue
-        if isinstance(factor, gtsam.BetweenFactorPose3):
-            plain.add(gtsam.BetweenFactorPose3(*factor.keys(), factor.measured(), base_noise(factor.noiseModel())))
-        elif isinstance(factor, gtsam.BetweenFactorPose2):
-            plain.add(gtsam.BetweenFactorPose2(*factor.keys(), factor.measured(), base_noise(factor.noiseModel())))
+        for kind in (gtsam.BetweenFactorPose3, gtsam.BetweenFactorPose2):
+            if isinstance(factor, kind):
+                plain.add(kind(*factor.keys(), factor.measured(), base_noise(factor.noiseModel())))
     with atomic_path(path) as tmp:
         gtsam.writeG2o(plain, values, str(tmp))
 

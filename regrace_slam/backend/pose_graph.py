@@ -85,7 +85,7 @@ class PoseGraph:
         self._node_ids: list[int] = []
         self._odom: dict[int, np.ndarray] = {}
         self._guess: dict[int, np.ndarray] = {}  # initial value of nodes not yet committed
-        self._estimate = gtsam.Values()
+        self._cached_estimate: gtsam.Values | None = gtsam.Values()
 
     # ---------------------------------------------------------------- building
     def _new_isam(self) -> gtsam.ISAM2:
@@ -204,7 +204,7 @@ class PoseGraph:
         self._clear_pending()
         for _ in range(self.cfg.extra_iterations):
             self._isam.update()
-        self._estimate = self._isam.calculateEstimate()
+        self._cached_estimate = None
         if self.cfg.gnc_verification and self._unverified:
             return self.verify_loops()
         return []
@@ -221,7 +221,8 @@ class PoseGraph:
         self._clear_pending()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
-        solution = gtsam.LevenbergMarquardtOptimizer(self.factor_graph(robust=True), values, params).optimize()
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self.factor_graph(robust=True), values, params)
+        solution = optimizer.optimize()
         self._rebuild(solution)
         if self.cfg.gnc_verification and self._unverified:
             return self.verify_loops()
@@ -254,15 +255,14 @@ class PoseGraph:
         unverified, self._unverified = self._unverified, set()
         if not self._loops:
             return []
-        removed: list[LoopClosure] = []
+        gated: list[LoopClosure] = []
         threshold = 0.5 * _chi2inv(self.cfg.gnc_inlier_probability, 6)
         if len(unverified) > self.cfg.gnc_gate_min_loops:
             candidates = [self._loops[h] for h in unverified if h in self._loops]
             costs = self.loop_costs(candidates)
             for loop, cost in zip(candidates, costs, strict=True):
                 if cost > self.cfg.gnc_gate_factor * threshold:
-                    loop.weight = 0.0
-                    removed.append(self._loops.pop(loop.handle))
+                    gated.append(self._loops.pop(loop.handle))
                     self._loop_slots.pop(loop.handle, None)
         graph = gtsam.NonlinearFactorGraph()
         for factor in self._fixed:
@@ -272,22 +272,34 @@ class PoseGraph:
             graph.add(self._loop_factor(self._loops[h], robust=False))
         if not handles:
             self._rebuild(self._estimate)
-            return removed
+            return gated
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(self.cfg.gnc_inner_iterations)
         params = gtsam.GncLMParams(lm)
         params.setLossType(gtsam.GncLossType.TLS if self.cfg.gnc_loss == "tls" else gtsam.GncLossType.GM)
         params.setKnownInliers(list(range(len(self._fixed))))
-        params.setMaxIterations(self.cfg.gnc_max_iterations)
+        if self.cfg.gnc_max_iterations != 100:  # gtsam's default; it warns on any change
+            params.setMaxIterations(self.cfg.gnc_max_iterations)
         optimizer = gtsam.GncLMOptimizer(graph, self._estimate, params)
         optimizer.setInlierCostThresholds(threshold)
         solution = optimizer.optimize()
         weights = np.asarray(optimizer.getWeights()).ravel()[len(self._fixed) :]
+        removed: list[LoopClosure] = []
         for h, w in zip(handles, weights, strict=True):
             self._loops[h].weight = float(w)
             if w < 0.5:
                 removed.append(self._loops.pop(h))
                 self._loop_slots.pop(h, None)
+        # A gated loop that the verified solution satisfies (TLS's own inlier test) comes back.
+        if gated:
+            costs = np.array([self._loop_factor(loop, robust=False).error(solution) for loop in gated])
+            for loop, cost in zip(gated, costs, strict=True):
+                if cost <= threshold:
+                    loop.weight = 1.0
+                    self._loops[loop.handle] = loop
+                else:
+                    loop.weight = 0.0
+                    removed.append(loop)
         self._rebuild(solution)
         return removed
 
@@ -316,13 +328,22 @@ class PoseGraph:
             (self._fixed_slots if kind == "fixed" else self._loop_slots)[key] = slot
         for _ in range(self.cfg.extra_iterations):
             self._isam.update()
-        self._estimate = self._isam.calculateEstimate()
+        self._cached_estimate = None
 
     # ---------------------------------------------------------------- reading
+    @property
+    def _estimate(self) -> gtsam.Values:
+        """iSAM2's current estimate, computed on demand (it costs O(nodes) per call)."""
+        if self._cached_estimate is None:
+            self._cached_estimate = self._isam.calculateEstimate()
+        return self._cached_estimate
+
     def _current_pose(self, submap_id: int) -> np.ndarray:
         if submap_id in self._guess:
             return self._guess[submap_id]
-        return self._estimate.atPose3(submap_id).matrix()
+        if self._cached_estimate is not None:
+            return self._cached_estimate.atPose3(submap_id).matrix()
+        return self._isam.calculateEstimatePose3(submap_id).matrix()
 
     @property
     def submap_ids(self) -> list[int]:

@@ -48,7 +48,7 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     near_pi = theta > np.pi - 1e-3
     if np.any(near_pi):
         Rp = R[near_pi]
-        M = 0.5 * (Rp + np.eye(3)) 
+        M = 0.5 * (Rp + np.eye(3))
         axis_idx = np.argmax(np.diagonal(M, axis1=1, axis2=2), axis=1)
         axis = M[np.arange(len(Rp)), :, axis_idx]
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
@@ -99,7 +99,8 @@ def interpolate_scan_poses(
         raise ValueError("at least one anchor is needed")
     if odom.shape != (len(anchors), 4, 4) or opt.shape != (len(anchors), 4, 4):
         raise ValueError(
-            f"{len(anchors)} anchors need (M, 4, 4) odometry and optimized poses, got {odom.shape}, {opt.shape}"
+            f"{len(anchors)} anchors need (M, 4, 4) odometry and optimized poses, "
+            f"got {odom.shape} and {opt.shape}"
         )
     if np.any(np.diff(anchors) <= 0):
         raise ValueError("anchor scans must be strictly increasing")

@@ -8,7 +8,7 @@ over a sequence and collects what those metrics need.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -125,8 +125,6 @@ def _detector(subs: EvaluationSubmaps, cfg: Config) -> LoopDetector:
 
 def _by_row(item, row: int):
     """The same descriptor / objects keyed by their row, so ids index the evaluation arrays."""
-    from dataclasses import replace
-
     return replace(item, submap_id=row)
 
 
@@ -176,10 +174,14 @@ def evaluate_place_recognition_run(
     q_idx = np.asarray(queries, dtype=np.int64)
     pos = subs.positions_xy
     excl = cfg.loops.time_exclusion_s
-    emb = {d: evaluate_place_recognition(pos, subs.timestamps, q_idx, emb_rank, emb_score, False, d, 20.0, excl)
-           for d in radii_m}
-    con = {d: evaluate_place_recognition(pos, subs.timestamps, q_idx, con_rank, con_score, True, d, 20.0, excl)
-           for d in radii_m}
+    emb = {
+        d: evaluate_place_recognition(pos, subs.timestamps, q_idx, emb_rank, emb_score, False, d, 20.0, excl)
+        for d in radii_m
+    }
+    con = {
+        d: evaluate_place_recognition(pos, subs.timestamps, q_idx, con_rank, con_score, True, d, 20.0, excl)
+        for d in radii_m
+    }
     return PlaceRecognitionRun(emb, con, len(queries), 1e3 * spent / max(len(queries), 1))
 
 
@@ -228,11 +230,14 @@ def evaluate_registration_run(
         cands = pairs[rows, 1]
         t0 = time.perf_counter()
         scored = detector.rerank(
-            _by_row(subs.descriptors[q], int(q)), _by_row(subs.objects[q], int(q)),
+            _by_row(subs.descriptors[q], int(q)),
+            _by_row(subs.objects[q], int(q)),
             Retrieval(cands.astype(np.int64), np.zeros(len(cands))),
         )
         for row, c, s in zip(rows, cands, scored, strict=True):
-            res = register_objects(subs.objects[q], subs.objects[c], s.inlier_pairs, s.transform, cfg.registration)
+            res = register_objects(
+                subs.objects[q], subs.objects[c], s.inlier_pairs, s.transform, cfg.registration
+            )
             estimates[row] = res.T_query_candidate
             accepted[row] = res.accepted
         spent += time.perf_counter() - t0

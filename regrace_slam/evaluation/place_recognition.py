@@ -133,9 +133,10 @@ def evaluate_place_recognition(
         f1_max, p_best, r_best = float(f1[best]), float(precision[best]), float(recall[best])
         threshold = float(thr_conf if higher_is_better else -thr_conf)
     else:
+        # No threshold finds a true positive: report the one that accepts nothing.
         counts = {
             "true_positives": 0,
-            "false_positives": int(fp_if_pos.sum()),
+            "false_positives": 0,
             "false_negatives": n_rev,
             "true_negatives": n_q - n_rev,
             "not_counted": 0,

@@ -38,7 +38,9 @@ def _rotation_angles(rotations: np.ndarray) -> np.ndarray:
     full precision at small angles, where the devkit's acos of the trace loses digits."""
     R = rotations
     cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    vee = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    vee = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1
+    )
     return np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), cos)
 
 

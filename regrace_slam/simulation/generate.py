@@ -48,7 +48,9 @@ def _find_calib(poses_file: Path) -> Path | None:
     return None
 
 
-def oncoming_traffic(traj: Trajectory, lane_offset: float, per_km: float, rng: np.random.Generator) -> Traffic:
+def oncoming_traffic(
+    traj: Trajectory, lane_offset: float, per_km: float, rng: np.random.Generator
+) -> Traffic:
     """Vehicles in the opposite lane of the route, each meeting the car once at a random time."""
     t = np.arange(traj.key_times[0], traj.key_times[-1], 0.25)
     poses = traj.poses_at(t)
@@ -117,7 +119,7 @@ def build_scenario(
         "route_length_m": round(traj.length, 1),
         **revisit_statistics(poses, times),
         "world": {
-            "extent_m": [round(v, 1) for v in world.layout.extent],
+            "extent_m": [round(float(v), 1) for v in world.layout.extent],
             "triangles": world.mesh.n_triangles,
             "objects": dict(sorted(world.counts.items())),
             "moving_vehicles": 0 if world.traffic is None else int(len(world.traffic.speed)),
@@ -126,8 +128,8 @@ def build_scenario(
             "model": "HDL-64E (simulated)",
             "beams": 64,
             **{k: getattr(cfg, k) for k in (
-                "azimuth_steps", "rate_hz", "max_range_m", "min_range_m", "range_noise_m", "beam_range_bias_m",
-                "vertical_bias_deg", "vertical_bias_spread_deg", "dropout")},
+                "azimuth_steps", "rate_hz", "max_range_m", "min_range_m", "range_noise_m",
+                "beam_range_bias_m", "vertical_bias_deg", "vertical_bias_spread_deg", "dropout")},
             "deskewed": False,
         },
     }

@@ -62,7 +62,8 @@ class GroundLayout:
     @property
     def extent(self) -> tuple[float, float, float, float]:
         h, w = self.shape
-        return (self.origin[0], self.origin[0] + w * self.cell, self.origin[1], self.origin[1] + h * self.cell)
+        x0, y0 = float(self.origin[0]), float(self.origin[1])
+        return (x0, x0 + w * self.cell, y0, y0 + h * self.cell)
 
     def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h, w = self.shape

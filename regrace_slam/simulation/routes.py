@@ -41,9 +41,9 @@ PRESETS: dict[str, Preset] = {
                    block_y_m=(27.0, 30.0), tail_m=32.0),
     # A loop, the first streets again (same direction), then a detour back along them (opposite).
     "town": Preset(
-        "town", (4, 3), (70.0, 105.0),
-        tuple(_loop(0, 0, 3, 2) + [(1, 0), (2, 0), (2, 1), (3, 1), (3, 0), (2, 0), (1, 0), (1, 1)]),
-        11.5,
+        "town", (4, 3), (60.0, 84.0),
+        tuple(_loop(0, 0, 3, 2) + [(1, 0), (2, 0), (2, 1), (3, 1), (3, 0), (2, 0), (1, 0)]),
+        12.0,
     ),
     # About KITTI 00's 3.7 km, with revisits of both kinds.
     "kitti-like": Preset(

@@ -15,7 +15,6 @@ from regrace_slam.simulation.layout import (
     PARKING,
     PARKING_LANE_M,
     ROAD,
-    SIDEWALK,
     TERRAIN,
     GroundLayout,
     Road,
@@ -147,8 +146,8 @@ class _Placer:
         cj, sj = np.cos(jitter), np.sin(jitter)
         u = np.array([cj * u[0] - sj * u[1], sj * u[0] + cj * u[1]])
         n = np.array([cj * n[0] - sj * n[1], sj * n[0] + cj * n[1]])
-        for width, depth in ((width, depth), (width, 0.7 * depth), (0.7 * width, 0.6 * depth),
-                             (0.5 * width, 7.0)):
+        tries = ((width, depth), (width, 0.7 * depth), (0.7 * width, 0.6 * depth), (0.5 * width, 7.0))
+        for width, depth in tries:  # noqa: B020 (shrink the building until the plot holds it)
             a = np.linspace(-width / 2, width / 2, max(int(width / 0.8), 2) + 1)
             bb = np.linspace(-1.2, depth, max(int(depth / 0.8), 2) + 1)
             pts = (front + a[:, None, None] * u + bb[None, :, None] * n).reshape(-1, 2)
@@ -246,6 +245,21 @@ class _Placer:
         centre = np.c_[pts + self.rng.normal(0, 0.15, pts.shape), np.full(k, z + hgt * 0.6)]
         radii = np.c_[self.rng.uniform(0.5, 0.8, (k, 2)), np.full(k, hgt * 0.6)]
         self.b.add_blobs(centre, radii, VEGETATION, self.new_instance("hedge"), self.rng.uniform(0.35, 0.55),
+                         self.rng)
+
+    def bushes(self, xy: np.ndarray) -> None:
+        """Free-standing shrubs (several blobs each) on the plots, e.g. in front gardens."""
+        xy = xy[(self.layout.label_at(xy) == TERRAIN) & self.clear_of_street(xy, 1.8) & self.is_free(xy)]
+        if len(xy) == 0:
+            return
+        k = 4
+        hgt = self.rng.uniform(0.8, 2.2, len(xy))
+        z = self.layout.surface_at(xy)
+        centre = np.repeat(np.c_[xy, z], k, axis=0) + np.c_[
+            self.rng.normal(0, 0.5, (len(xy) * k, 2)), np.repeat(hgt * 0.5, k)]
+        radii = np.c_[self.rng.uniform(0.5, 1.1, (len(xy) * k, 2)), np.repeat(hgt * 0.55, k)]
+        inst = np.repeat([self.new_instance("bush") for _ in range(len(xy))], k)
+        self.b.add_blobs(centre, radii, VEGETATION, inst, np.repeat(self.rng.uniform(0.35, 0.6, len(xy)), k),
                          self.rng)
 
     def fence(self, a: np.ndarray, b: np.ndarray, z: float) -> None:
@@ -376,6 +390,10 @@ def build_world(
                     if placed and setback > 1.0 and rng.random() < 0.9:  # a front garden hedge
                         a = xy + inward * (front_off + 0.5) - tan * (width / 2 - 0.5)
                         p.hedge(a, a + tan * (width - 1.0), float(layout.surface_at(a[None])[0]))
+                    if placed and setback > 2.5:  # and shrubs in it
+                        k = int(rng.integers(1, 4))
+                        along = rng.uniform(-width / 2, width / 2, k)[:, None] * tan
+                        p.bushes(xy + along + inward * (front_off + rng.uniform(1.5, setback, (k, 1))))
                 if not placed:
                     a = front - tan * width / 2 - inward * 1.0
                     b = front + tan * width / 2 - inward * 1.0
@@ -386,6 +404,9 @@ def build_world(
                             p.fence(a, b, z)
                         else:
                             p.hedge(a, b, z)
+                        k = int(rng.integers(1, 5))
+                        p.bushes(front + rng.uniform(-width / 2, width / 2, (k, 1)) * tan
+                                 + rng.uniform(1.0, 6.0, (k, 1)) * inward)
                 elif gap > 2.0 and rng.random() < 0.6:
                     a = xy + tan * (width / 2 + 0.3) + inward * (front_off + 0.4)
                     b = a + tan * (gap - 0.6)
@@ -394,8 +415,6 @@ def build_world(
 
         # Street trees, lamp posts, signs, pedestrians and parked vehicles.
         for side in (1.0, -1.0):
-            _, _, left = _at(pts, s, t, s)
-            out = side * left
             if road.trees and rng.random() < 0.85:
                 q = np.arange(rng.uniform(2, 8), length - 2, rng.uniform(6.0, 11.0))
                 q = q + rng.uniform(-1.0, 1.0, q.size)
@@ -409,19 +428,19 @@ def build_world(
             xy, _, lf = _at(pts, s, t, q)
             base = xy + side * lf * (road.edge + 0.45)
             for bxy, l_ in zip(base, lf, strict=True):
-                if layout.label_at(bxy[None])[0] == SIDEWALK and p.is_free(bxy[None])[0]:
+                if p.clear_of_street(bxy[None], 0.4)[0] and p.is_free(bxy[None])[0]:
                     p.pole(np.r_[bxy, layout.surface_at(bxy[None])[0]], -side * l_)
             for q_end, facing in ((rng.uniform(5, 10), 1.0), (length - rng.uniform(5, 10), -1.0)):
                 if rng.random() < 0.6 and 0 < q_end < length:
                     xy, tan, lf = _at(pts, s, t, q_end)
                     bxy = xy + side * lf * (road.edge + 0.6)
-                    if layout.label_at(bxy[None])[0] == SIDEWALK and p.is_free(bxy[None])[0]:
+                    if p.clear_of_street(bxy[None], 0.4)[0] and p.is_free(bxy[None])[0]:
                         p.sign(np.r_[bxy, layout.surface_at(bxy[None])[0]], facing * tan)
             n_people = rng.poisson(length / 60.0)
             for q_p in rng.uniform(0, length, n_people):
                 xy, _, lf = _at(pts, s, t, q_p)
                 bxy = xy + side * lf * (road.edge + rng.uniform(0.3, 1.0) * road.sidewalk)
-                if layout.label_at(bxy[None])[0] == SIDEWALK and p.is_free(bxy[None])[0]:
+                if p.clear_of_street(bxy[None], 0.4)[0] and p.is_free(bxy[None])[0]:
                     p.person(np.r_[bxy, layout.surface_at(bxy[None])[0]])
             if road.parking:
                 q = rng.uniform(0, 4)
@@ -430,7 +449,8 @@ def build_world(
                     slot = rng.uniform(9.0, 11.0) if truck else rng.uniform(5.2, 6.8)
                     mid = q + slot / 2
                     if mid < length and rng.random() < 0.45:
-                        xy, tan, lf = _at(pts, s, t, np.array([mid - slot / 2 + 0.3, mid, mid + slot / 2 - 0.3]))
+                        ends = np.array([mid - slot / 2 + 0.3, mid, mid + slot / 2 - 0.3])
+                        xy, tan, lf = _at(pts, s, t, ends)
                         cxy = xy + side * lf * (road.half_width + PARKING_LANE_M / 2 + 0.05)
                         if np.all(layout.label_at(cxy) == PARKING):
                             heading = tan[1] if side < 0 else -tan[1]

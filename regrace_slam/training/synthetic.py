@@ -9,10 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import fpsample
 import numpy as np
-import torch
 
-from regrace_slam.model.riconv import farthest_point_sample
 from regrace_slam.objects.types import SubmapObjects
 
 
@@ -87,7 +86,8 @@ def random_objects(
     shapes = [_random_shape(rng, 4 * points, noise_m) for _ in range(count)]
     pts = np.stack([s[0] for s in shapes])
     normals = np.stack([s[1] for s in shapes])
-    order = farthest_point_sample(torch.from_numpy(pts), points).numpy()[..., None]
+    order = np.stack([fpsample.fps_sampling(p.astype(np.float32), points, start_idx=0) for p in pts])
+    order = order.astype(np.int64)[..., None]
     labels = np.array([s[2] for s in shapes], dtype=np.uint16)
     return np.take_along_axis(pts, order, 1), np.take_along_axis(normals, order, 1), labels
 

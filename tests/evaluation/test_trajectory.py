@@ -75,7 +75,10 @@ def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
     est, gt = orb_and_gt
     traj_est, traj_ref = _evo_paths(est, gt)
     seg = kitti_segments(est, gt)
-    ours = {(int(f), int(last), float(L)): t for f, last, L, t in zip(seg.first, seg.last, seg.length_m, seg.t_err)}
+    ours = {
+        (int(f), int(last), float(L)): t
+        for f, last, L, t in zip(seg.first, seg.last, seg.length_m, seg.t_err, strict=True)
+    }
     evo_ratios, matched = [], 0
     for L in (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0):
         evo_rpe = metrics.RPE(

@@ -5,9 +5,8 @@ from pathlib import Path
 import pytest
 
 from regrace_slam.config import SimulationConfig
-from regrace_slam.simulation.generate import build_scenario
+from regrace_slam.simulation.generate import build_scenario, lidar_model
 from regrace_slam.simulation.sensor import LidarSimulator
-from regrace_slam.simulation.generate import lidar_model
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 

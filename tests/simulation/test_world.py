@@ -24,7 +24,7 @@ def test_buildings_and_trees_stay_off_the_street(tiny_scenario):
         assert len(centres) > 0, f"no triangles of class {cls}"
         on_street = np.isin(world.layout.label_at(centres[:, :2]), (ROAD, PARKING))
         low = centres[:, 2] - world.layout.height_at(centres[:, :2]) < 2.5
-        assert not np.any(on_street & low), f"class {cls}: {np.sum(on_street & low)} low triangles on the street"
+        assert not np.any(on_street & low), f"class {cls}: {np.sum(on_street & low)} low triangles on street"
 
 
 def test_route_drives_on_the_road(tiny_scenario):

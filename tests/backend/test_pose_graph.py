@@ -1,0 +1,196 @@
+"""The submap pose graph on small hand-built graphs: GTSAM's conventions, loop removal by factor
+slot, GNC verification, marginals, g2o export."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from regrace_slam.backend import PoseGraph
+from regrace_slam.backend.g2o import read_g2o
+from regrace_slam.config import BackendConfig
+
+
+def _pose(rotvec, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def _square_drive(n_per_side: int = 10, step: float = 2.0) -> np.ndarray:
+    """True poses around a square block, returning to the start (one lap)."""
+    poses, T = [], np.eye(4)
+    turn = _pose([0, 0, np.pi / 2], [0, 0, 0])
+    for _side in range(4):
+        for _ in range(n_per_side):
+            poses.append(T.copy())
+            T = T @ _pose([0, 0, 0], [step, 0, 0])
+        T = T @ turn
+    return np.array(poses)
+
+
+def _drifted(truth: np.ndarray, yaw_per_step: float = 0.01) -> np.ndarray:
+    """Odometry that turns a little too much at every step (heading drift)."""
+    odom = [truth[0]]
+    bias = _pose([0, 0, yaw_per_step], [0, 0, 0])
+    for a, b in zip(truth[:-1], truth[1:]):
+        odom.append(odom[-1] @ (np.linalg.inv(a) @ b) @ bias)
+    return np.array(odom)
+
+
+LOOP_INFO = np.diag([1e4, 1e4, 1e4, 1e2, 1e2, 1e2])  # rotation first: 0.01 rad, 0.1 m
+
+
+def _plain(**kw) -> BackendConfig:
+    return BackendConfig(robust_kernel="none", gnc_verification=False, **kw)
+
+
+def test_loop_convention_is_inverse_query_times_candidate():
+    """A loop T_q_c pulls the estimate to inv(X_q) @ X_c = T_q_c, not its inverse."""
+    graph = PoseGraph(_plain(odometry_sigmas=[1.0, 1.0, 1.0, 100.0, 100.0, 100.0]))
+    graph.add_submap(0, np.eye(4))
+    graph.add_submap(1, _pose([0, 0, 0.0], [1, 0, 0]))
+    T_0_1 = _pose([0.0, 0.0, 0.3], [5.0, 2.0, -1.0])
+    graph.add_loop(0, 1, T_0_1, np.eye(6) * 1e6)
+    graph.update()
+    for _ in range(3):
+        graph.update()
+    X = graph.estimate()
+    np.testing.assert_allclose(np.linalg.inv(X[0]) @ X[1], T_0_1, atol=1e-4)
+
+
+def test_noise_order_is_rotation_then_translation():
+    """Prior sigmas of 0.01 (rotation) and 1 (translation) show up in that order in the marginal."""
+    graph = PoseGraph(_plain(prior_sigmas=[0.01, 0.01, 0.01, 1.0, 1.0, 1.0]))
+    graph.add_submap(0, np.eye(4))
+    graph.update()
+    cov = graph.marginal_covariance(0)
+    np.testing.assert_allclose(np.diag(cov), [1e-4] * 3 + [1.0] * 3, rtol=1e-6)
+    # A loop information with tight rotation and loose translation: the loop pins the relative
+    # rotation but the odometry (tight in translation here) keeps the translation.
+    graph = PoseGraph(_plain(odometry_sigmas=[1.0, 1.0, 1.0, 0.001, 0.001, 0.001]))
+    graph.add_submap(0, np.eye(4))
+    graph.add_submap(1, _pose([0, 0, 0], [1, 0, 0]))
+    graph.add_loop(0, 1, _pose([0, 0, 0.5], [3, 0, 0]), np.diag([1e6] * 3 + [1e-6] * 3))
+    graph.update()
+    for _ in range(3):
+        graph.update()
+    rel = np.linalg.inv(graph.estimate()[0]) @ graph.estimate()[1]
+    assert Rotation.from_matrix(rel[:3, :3]).magnitude() == pytest.approx(0.5, abs=1e-3)
+    assert rel[0, 3] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_odometry_noise_scales_with_distance():
+    def second_node_cov(step: float) -> np.ndarray:
+        graph = PoseGraph(_plain(odometry_scale_with_distance=True, odometry_reference_m=5.0))
+        graph.add_submap(0, np.eye(4))
+        graph.add_submap(1, _pose([0, 0, 0], [step, 0, 0]))
+        graph.update()
+        return graph.marginal_covariance(1)
+
+    near, far = second_node_cov(5.0), second_node_cov(20.0)
+    # Variance grows linearly with distance: 4x the distance, 4x the odometry's share.
+    assert far[5, 5] == pytest.approx(4.0 * near[5, 5], rel=0.01)
+    assert near[5, 5] == pytest.approx(0.1**2, rel=0.01)
+
+
+def _lap_graph(cfg: BackendConfig, false_loop: bool):
+    truth = _square_drive()
+    odom = _drifted(truth)
+    graph = PoseGraph(cfg)
+    for i, T in enumerate(odom):
+        graph.add_submap(i, T)
+    true_handles = []
+    for q, c in [(39, 0), (38, 1), (37, 2)]:
+        true_handles.append(graph.add_loop(q, c, np.linalg.inv(truth[q]) @ truth[c], LOOP_INFO))
+    false_handle = None
+    if false_loop:
+        false_handle = graph.add_loop(25, 5, _pose([0.3, -0.2, 2.0], [4.0, 7.0, 1.0]), LOOP_INFO)
+    return graph, truth, odom, true_handles, false_handle
+
+
+def _position_rmse(graph: PoseGraph, truth: np.ndarray) -> float:
+    _, est = graph.estimate_array()
+    return float(np.sqrt(np.mean(np.sum((est[:, :3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
+
+
+def test_loops_remove_drift_and_removal_by_slot_restores_the_odometry():
+    cfg = _plain(extra_iterations=5)
+    graph, truth, odom, handles, _ = _lap_graph(cfg, false_loop=False)
+    graph.update()
+    odom_err = float(np.sqrt(np.mean(np.sum((odom[:, :3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
+    assert _position_rmse(graph, truth) < 0.2 * odom_err
+    for h in handles:
+        graph.remove_loop(h)
+    graph.update()
+    _, est = graph.estimate_array()
+    np.testing.assert_allclose(est, odom, atol=1e-6)
+    assert graph.loops == {}
+    with pytest.raises(KeyError):
+        graph.remove_loop(handles[0])
+
+
+def test_plain_least_squares_is_bent_by_a_false_loop_and_gnc_removes_it():
+    plain, truth, *_ = _lap_graph(_plain(extra_iterations=5), false_loop=True)
+    plain.update()
+    bent = _position_rmse(plain, truth)
+
+    cfg = BackendConfig(extra_iterations=5)  # default kernel and GNC verification
+    graph, truth, _, true_handles, false_handle = _lap_graph(cfg, false_loop=True)
+    removed = graph.update()
+    assert [loop.handle for loop in removed] == [false_handle]
+    assert set(graph.loops) == set(true_handles)
+    clean, *_ = _lap_graph(_plain(extra_iterations=5), false_loop=False)
+    clean.update()
+    assert bent > 1.0
+    # Close to least squares without the false loop (the kernel stays on the surviving loops).
+    assert _position_rmse(graph, truth) < _position_rmse(clean, truth) + 0.05
+
+
+def test_pending_loop_can_be_dropped_before_update():
+    graph, truth, odom, handles, false_handle = _lap_graph(_plain(), false_loop=True)
+    graph.remove_loop(false_handle)
+    graph.update()
+    assert set(graph.loops) == set(handles)
+
+
+def test_new_nodes_start_from_the_corrected_map():
+    graph, truth, odom, _, _ = _lap_graph(_plain(extra_iterations=5), false_loop=False)
+    graph.update()
+    corrected_last = graph.estimate()[39]
+    step = _pose([0, 0, 0], [2.0, 0, 0])
+    graph.add_submap(40, odom[39] @ step)
+    graph.update()
+    np.testing.assert_allclose(graph.estimate()[40], corrected_last @ step, atol=1e-3)
+
+
+def test_export_to_g2o_round_trips(tmp_path):
+    graph, *_ = _lap_graph(BackendConfig(gnc_verification=False), false_loop=False)
+    graph.update()
+    path = tmp_path / "out" / "graph.g2o"
+    graph.to_g2o(path)
+    loaded = read_g2o(path)
+    assert loaded.is3d and loaded.num_poses == 40
+    assert loaded.graph.size() == 39 + 3  # odometry + loops; the prior has no g2o form
+    keys, est = graph.estimate_array()
+    for k in (0, 17, 39):
+        np.testing.assert_allclose(loaded.initial.atPose3(int(k)).matrix(), est[k], atol=1e-4)
+    assert not list(path.parent.glob(".*"))  # no temporary left behind
+
+
+def test_bad_calls_are_rejected():
+    graph = PoseGraph(_plain())
+    graph.add_submap(0, np.eye(4))
+    with pytest.raises(ValueError, match="already"):
+        graph.add_submap(0, np.eye(4))
+    with pytest.raises(ValueError, match="not in the pose graph"):
+        graph.add_loop(0, 7, np.eye(4), np.eye(6))
+    graph.add_submap(1, np.eye(4))
+    with pytest.raises(ValueError, match="positive definite"):
+        graph.add_loop(0, 1, np.eye(4), -np.eye(6))
+    with pytest.raises(ValueError, match="4x4"):
+        graph.add_submap(2, np.eye(3))
+    with pytest.raises(RuntimeError, match="update"):
+        graph.marginal_covariance(0)
