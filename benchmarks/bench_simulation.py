@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -34,6 +35,7 @@ def time_stages(cfg: SimulationConfig, preset: str | None, poses: Path | None, n
     sim.scan(traj, 0)  # Embree builds its BVH on the first cast
     idx = np.linspace(1, len(traj.scan_times) - 1, n).astype(int)
     t_cast = t_finish = 0.0
+    c0 = time.process_time()
     for i in idx:
         a = time.perf_counter()
         raw = sim.cast(traj, int(i))
@@ -41,7 +43,8 @@ def time_stages(cfg: SimulationConfig, preset: str | None, poses: Path | None, n
         sim.finish(raw)
         t_cast += b - a
         t_finish += time.perf_counter() - b
-    return {"world_s": t_world, "cast_s": t_cast / n, "finish_s": t_finish / n,
+    cpu = (time.process_time() - c0) / n
+    return {"world_s": t_world, "cast_s": t_cast / n, "finish_s": t_finish / n, "cpu_s": cpu,
             "triangles": world.mesh.n_triangles}
 
 
@@ -116,11 +119,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--timing-only", action="store_true", help="only time world building and scans")
     args = ap.parse_args()
     cfg = SimulationConfig(seed=args.seed)
     preset = None if args.kitti_poses else args.preset
     name = args.kitti_poses.name if args.kitti_poses else args.preset
 
+    if args.timing_only:
+        st = time_stages(cfg, preset, args.kitti_poses)
+        print(f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: "
+              f"cast {st['cast_s']:.3f} s, noise+labels {st['finish_s']:.3f} s, CPU {st['cpu_s']:.3f} s; "
+              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        return
     root = args.out / "sequences" / cfg.sequence
     if not (args.reuse and (root / "poses.txt").is_file()):
         t0 = time.perf_counter()
@@ -139,7 +149,8 @@ def main() -> None:
     st = time_stages(cfg, preset, args.kitti_poses)
     print(f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: "
           f"cast {st['cast_s']:.3f} s, noise+labels {st['finish_s']:.3f} s "
-          f"(overlapped with the next cast when generating)")
+          f"(overlapped with the next cast when generating); CPU time {st['cpu_s']:.3f} s per scan; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     seq = KittiSequence(root)
     counts = objects_per_submap(seq)

@@ -110,7 +110,7 @@ class LoopConfig(Section):
     time_exclusion_s: float = Field(30.0, ge=0)
     top_k: int = Field(20, ge=1)
     ransac_iterations: int = Field(1000, ge=1, description="samples drawn per candidate")
-    ransac_max_models: int = Field(256, ge=1, description="samples passing the edge check solved per candidate")
+    ransac_max_models: int = Field(256, ge=1, description="passing samples solved per candidate")
     ransac_sample: int = Field(4, ge=3)
     edge_ratio: float = Field(0.8, gt=0, le=1)
     inlier_m: float = Field(1.0, gt=0)
@@ -123,13 +123,14 @@ class RegistrationConfig(Section):
     method: Literal["point_to_point", "point_to_plane"] = "point_to_plane"
     threshold_m: float = Field(0.5, gt=0)
     max_iterations: int = Field(50, ge=1)
-    source_points_per_object: int = Field(128, ge=1, description="candidate points per inlier object (ICP source)")
-    target_points_per_object: int = Field(512, ge=1, description="query points per inlier object (ICP target)")
+    source_points_per_object: int = Field(128, ge=1, description="candidate points per object (ICP source)")
+    target_points_per_object: int = Field(512, ge=1, description="query points per object (ICP target)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="reject: fewer source points matched than this")
     max_rmse_m: float = Field(0.3, gt=0, description="reject: a larger RMSE over the matched points")
     # Neighbouring points' errors are correlated, so the information matrix counts at most this many
     # correspondences, each with the noise of the fit's RMSE (floored at information_min_sigma_m).
-    information_max_points: int = Field(500, ge=1)
+    # 50 gives ~2 cm / 0.1 deg standard deviations at a 0.12 m RMSE: the errors measured on real scans.
+    information_max_points: int = Field(50, ge=1)
     information_min_sigma_m: float = Field(0.05, gt=0)
 
 
@@ -155,8 +156,9 @@ class BackendConfig(Section):
     gnc_gate_min_loops: int = Field(50, ge=0)
     gnc_gate_factor: float = Field(100.0, gt=1)
     gnc_inner_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations per GNC step")
-    relinearize_threshold: float = Field(0.01, gt=0)
-    relinearize_skip: int = Field(1, ge=1)
+    # iSAM2 relinearizes variables whose update exceeds the threshold, every relinearize_skip updates.
+    relinearize_threshold: float = Field(0.1, gt=0)
+    relinearize_skip: int = Field(10, ge=1)
     extra_iterations: int = Field(0, ge=0, description="further iSAM2 iterations after each update")
 
 

@@ -23,9 +23,10 @@ from regrace_slam.backend.noise import (
 from regrace_slam.config import BackendConfig
 
 
-@dataclass
+@dataclass(eq=False)
 class LoopClosure:
-    """A loop constraint as added; ``weight`` is its last GNC weight (1 inlier, 0 outlier)."""
+    """A loop constraint as added, and the handle ``add_loop`` returns (compared and hashed by
+    identity); ``weight`` is its last GNC weight (1 inlier, 0 outlier)."""
 
     handle: int
     query_id: int
@@ -80,6 +81,7 @@ class PoseGraph:
         self._fixed_slots: dict[int, int] = {}
         self._loops: dict[int, LoopClosure] = {}  # live loops
         self._loop_slots: dict[int, int] = {}
+        self._removed: list[LoopClosure] = []
         self._next_handle = 0
         self._unverified: set[int] = set()
         self._node_ids: list[int] = []
@@ -139,9 +141,10 @@ class PoseGraph:
 
     def add_loop(
         self, query_id: int, candidate_id: int, T_query_candidate: np.ndarray, information: np.ndarray
-    ) -> int:
+    ) -> LoopClosure:
         """A loop constraint T_query_candidate = inv(X_query) @ X_candidate with its 6x6 information
-        (rotation then translation), wrapped in the configured kernel. Returns the loop's handle."""
+        (rotation then translation), wrapped in the configured kernel. Returns the loop (its handle
+        for ``remove_loop``; verification returns the same objects)."""
         query_id, candidate_id = int(query_id), int(candidate_id)
         for node in (query_id, candidate_id):
             if node not in self._odom:
@@ -159,7 +162,7 @@ class PoseGraph:
         self._pending_factors.add(self._loop_factor(loop, robust=True))
         self._pending_slots.append(("loop", handle))
         self._unverified.add(handle)
-        return handle
+        return loop
 
     def _loop_factor(self, loop: LoopClosure, robust: bool) -> gtsam.BetweenFactorPose3:
         noise = gaussian_from_information(loop.information)
@@ -168,8 +171,9 @@ class PoseGraph:
         T = _pose3(loop.T_query_candidate)
         return gtsam.BetweenFactorPose3(loop.query_id, loop.candidate_id, T, noise)
 
-    def remove_loop(self, handle: int) -> LoopClosure:
+    def remove_loop(self, loop: LoopClosure | int) -> LoopClosure:
         """Take a loop out of the graph; it leaves the optimization at the next ``update()``."""
+        handle = loop.handle if isinstance(loop, LoopClosure) else int(loop)
         if handle not in self._loops:
             raise KeyError(f"no live loop with handle {handle}")
         loop = self._loops.pop(handle)
@@ -193,6 +197,9 @@ class PoseGraph:
         """One iSAM2 update with everything added or removed since the last one (plus
         ``cfg.extra_iterations`` further iSAM2 iterations). With ``cfg.gnc_verification`` and new
         loops, the loops are then verified; returns the loops that verification removed."""
+        return self._update(verify=self.cfg.gnc_verification)
+
+    def _update(self, verify: bool) -> list[LoopClosure]:
         if not self._node_ids:
             return []
         result = self._isam.update(self._pending_factors, self._pending_values, self._pending_removals)
@@ -205,7 +212,7 @@ class PoseGraph:
         for _ in range(self.cfg.extra_iterations):
             self._isam.update()
         self._cached_estimate = None
-        if self.cfg.gnc_verification and self._unverified:
+        if verify and self._unverified:
             return self.verify_loops()
         return []
 
@@ -247,11 +254,13 @@ class PoseGraph:
 
         When more than ``cfg.gnc_gate_min_loops`` loops await verification at once, loops whose cost
         at the current estimate exceeds ``cfg.gnc_gate_factor`` times the inlier threshold are
-        rejected before GNC: each random long-range loop left in the graph adds fill-in to every
-        GNC step, and a batch of them makes GNC's dozens of solves prohibitively slow. A few new
-        loops (the incremental case) always go to GNC, however far the map has drifted."""
+        set aside before GNC: each random long-range loop left in the graph adds fill-in to every
+        GNC step, and a batch of them makes GNC's dozens of solves prohibitively slow. A set-aside
+        loop that the verified solution satisfies (TLS's inlier test) comes back; the others count
+        as removed. A few new loops (the incremental case) always go to GNC, however far the map
+        has drifted since they were last consistent with it."""
         if self._pending_slots or self._pending_removals:
-            self.update_without_verification()
+            self._update(verify=False)
         unverified, self._unverified = self._unverified, set()
         if not self._loops:
             return []
@@ -271,7 +280,10 @@ class PoseGraph:
         for h in handles:
             graph.add(self._loop_factor(self._loops[h], robust=False))
         if not handles:
+            for loop in gated:
+                loop.weight = 0.0
             self._rebuild(self._estimate)
+            self._removed.extend(gated)
             return gated
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(self.cfg.gnc_inner_iterations)
@@ -290,7 +302,6 @@ class PoseGraph:
             if w < 0.5:
                 removed.append(self._loops.pop(h))
                 self._loop_slots.pop(h, None)
-        # A gated loop that the verified solution satisfies (TLS's own inlier test) comes back.
         if gated:
             costs = np.array([self._loop_factor(loop, robust=False).error(solution) for loop in gated])
             for loop, cost in zip(gated, costs, strict=True):
@@ -301,14 +312,8 @@ class PoseGraph:
                     loop.weight = 0.0
                     removed.append(loop)
         self._rebuild(solution)
+        self._removed.extend(removed)
         return removed
-
-    def update_without_verification(self) -> None:
-        verify, self.cfg.gnc_verification = self.cfg.gnc_verification, False
-        try:
-            self.update()
-        finally:
-            self.cfg.gnc_verification = verify
 
     def _rebuild(self, values: gtsam.Values) -> None:
         """A fresh iSAM2 over the live factors, linearized at ``values``."""
@@ -350,9 +355,15 @@ class PoseGraph:
         return list(self._node_ids)
 
     @property
-    def loops(self) -> dict[int, LoopClosure]:
-        """The live loops by handle."""
-        return dict(self._loops)
+    def loops(self) -> list[LoopClosure]:
+        """The live loops, in the order they were added."""
+        return list(self._loops.values())
+
+    @property
+    def removed_loops(self) -> list[LoopClosure]:
+        """Every loop verification has removed so far (``update`` and ``verify_loops`` also return
+        each call's own)."""
+        return list(self._removed)
 
     def estimate(self) -> dict[int, np.ndarray]:
         """The current optimized T_world_submap of every committed submap."""

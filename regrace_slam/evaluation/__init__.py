@@ -1,0 +1,1 @@
+"""Evaluation protocols: trajectory drift, place recognition, registration (DESIGN.md section 5)."""

@@ -116,7 +116,8 @@ def evaluate_place_recognition(
     npos = np.cumsum(np.ones(n_q, dtype=np.int64))[last_of_tie]
     fn = n_rev - pos_rev
     with np.errstate(invalid="ignore", divide="ignore"):
-        precision = np.where(tp + fp > 0, tp / (tp + fp), 0.0)
+        # No counted positive yet: precision 1 by convention (the curve starts at the top left).
+        precision = np.where(tp + fp > 0, tp / (tp + fp), 1.0)
         recall = np.where(tp + fn > 0, tp / (tp + fn), 0.0)
         f1 = np.where(precision + recall > 0, 2 * precision * recall / (precision + recall), 0.0)
 

@@ -60,57 +60,39 @@ def _relative(poses: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     return _inverse(poses[i]) @ poses[j]
 
 
-@dataclass(frozen=True)
-class Alignment:
-    """The similarity that maps estimate positions onto the reference: ``q ~ scale * R @ p + t``."""
-
-    rotation: np.ndarray  # (3, 3)
-    translation: np.ndarray  # (3,)
-    scale: float = 1.0
-
-    @property
-    def matrix(self) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, :3] = self.scale * self.rotation
-        T[:3, 3] = self.translation
-        return T
-
-    def apply(self, poses: np.ndarray) -> np.ndarray:
-        """The aligned poses: positions mapped by the similarity, orientations rotated by R."""
-        out = np.array(poses, dtype=np.float64, copy=True)
-        out[:, :3, :3] = self.rotation @ out[:, :3, :3]
-        out[:, :3, 3] = self.scale * out[:, :3, 3] @ self.rotation.T + self.translation
-        return out
-
-
-def umeyama_align(est_xyz: np.ndarray, gt_xyz: np.ndarray, with_scale: bool = False) -> Alignment:
-    """Least-squares rigid (or similarity) transform from ``est_xyz`` (N,3) onto ``gt_xyz`` (N,3).
-
-    Umeyama 1991, as evo implements it; the reflection case is excluded."""
+def umeyama_align(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3,3), t (3,)): the rigid transform, no scale, that best maps ``est_xyz`` (N,3) onto
+    ``gt_xyz`` (N,3) in least squares, ``gt ~ est @ R.T + t``. Umeyama 1991 as evo implements it;
+    the reflection case is excluded."""
     x = np.asarray(est_xyz, dtype=np.float64)
     y = np.asarray(gt_xyz, dtype=np.float64)
     if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"need two (N, 3) point sets of equal shape, got {x.shape} and {y.shape}")
     mx, my = x.mean(axis=0), y.mean(axis=0)
-    xc, yc = x - mx, y - my
-    cov = yc.T @ xc / len(x)
+    cov = (y - my).T @ (x - mx) / len(x)
     u, d, vt = np.linalg.svd(cov)
     if np.count_nonzero(d > np.finfo(d.dtype).eps) < 2:
-        raise ValueError("positions are degenerate (collinear or coincident): alignment is undefined")
+        raise ValueError("positions are degenerate (coincident or collinear): alignment is undefined")
     s = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0.0:
         s[2, 2] = -1.0
     rotation = u @ s @ vt
-    scale = float(np.trace(np.diag(d) @ s) / np.mean(np.sum(xc**2, axis=1))) if with_scale else 1.0
-    translation = my - scale * rotation @ mx
-    return Alignment(rotation, translation, scale)
+    return rotation, my - rotation @ mx
+
+
+def align_poses(poses: np.ndarray, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Poses moved by the rigid transform (R, t): positions and orientations both."""
+    out = np.array(poses, dtype=np.float64, copy=True)
+    out[:, :3, :3] = rotation @ out[:, :3, :3]
+    out[:, :3, 3] = out[:, :3, 3] @ rotation.T + translation
+    return out
 
 
 def ate_errors(est: np.ndarray, gt: np.ndarray, align: bool = True) -> np.ndarray:
     """Per-pose position error (m) after SE(3) Umeyama alignment of the estimate onto the reference."""
     est, gt = _check_pair(est, gt)
     if align:
-        est = umeyama_align(est[:, :3, 3], gt[:, :3, 3]).apply(est)
+        est = align_poses(est, *umeyama_align(est[:, :3, 3], gt[:, :3, 3]))
     return np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
 
 

@@ -79,7 +79,10 @@ def read_times(path: str | Path) -> np.ndarray:
 
 def read_bin(path: Path) -> np.ndarray:
     """(N, 4) float32 x, y, z, intensity of a KITTI .bin scan."""
-    size = path.stat().st_size
+    try:
+        size = path.stat().st_size
+    except OSError:
+        raise InputError(path, "scan file disappeared or is unreadable") from None
     if size % 16 != 0:
         raise InputError(path, f"size {size} bytes is not a multiple of 16 (float32 x, y, z, intensity)")
     if size == 0:

@@ -71,6 +71,8 @@ class LoopDetector:
 
     def add(self, descriptor: SubmapDescriptor, objects: SubmapObjects, timestamp: float) -> None:
         _check_pair(descriptor, objects)
+        if descriptor.submap_id in self._entries:
+            raise ValueError(f"submap {descriptor.submap_id} is already in the loop detector")
         self.database.add(descriptor.submap_id, timestamp, descriptor.global_descriptor)
         self._entries[descriptor.submap_id] = _Entry(
             np.asarray(objects.centres, dtype=np.float64), np.asarray(descriptor.object_features)

@@ -86,10 +86,12 @@ def ransac_rigid_batch(
     """One RANSAC per correspondence set (src[b][k] <-> dst[b][k]), all solved together.
 
     A sample is kept only if every edge between its points has the same length in both sets up to
-    ``edge_ratio`` (min/max). Of the samples that pass, at most ``max_models`` per set (the first drawn)
-    are solved: outliers rarely pass the check, so many passing samples mean a high inlier ratio, for
-    which a few hundred models are far more than enough; it bounds the SVDs. The best model has the most inliers (ties: smallest summed residual);
-    it is then refit on its inliers ``refinements`` times. Seeded: the same input gives the same answer.
+    ``edge_ratio`` (min/max). Of the samples that pass, at most ``max_models`` per set (the first
+    drawn) are solved: outliers rarely pass the check, so many passing samples mean a high inlier
+    ratio, for which a few hundred models are far more than enough; it bounds the SVDs. The best
+    model has the most inliers (ties: smallest summed residual); it is then refit on its inliers
+    ``refinements`` times. Sets with fewer than ``sample_size`` (but at least 3) matches use samples
+    of all their matches. Seeded: the same input gives the same answer.
     """
     if len(src) != len(dst):
         raise ValueError("src and dst must hold the same number of correspondence sets")
@@ -97,27 +99,54 @@ def ransac_rigid_batch(
     for s, d in zip(src, dst, strict=True):
         if len(s) != len(d):
             raise ValueError("each src set must have as many points as its dst set")
-    results: list[RansacResult | None] = [None] * len(src)
-    solvable = np.flatnonzero(counts >= 3)
-    for b in np.flatnonzero(counts < 3):
-        results[b] = RansacResult(np.eye(4), np.zeros(counts[b], dtype=bool))
-    if solvable.size == 0:
-        return results  # type: ignore[return-value]
+    results: list[RansacResult] = [
+        RansacResult(np.eye(4), np.zeros(int(c), dtype=bool)) for c in counts
+    ]  # stays for sets of fewer than 3 matches: they cannot fix a rigid transform
+    groups = [(np.flatnonzero(counts >= sample_size), sample_size)]
+    groups += [(np.flatnonzero(counts == k), k) for k in range(3, sample_size)]
+    for members, size in groups:
+        if members.size:
+            solved = _ransac_group(
+                [src[b] for b in members],
+                [dst[b] for b in members],
+                counts[members],
+                iterations,
+                size,
+                edge_ratio,
+                inlier_m,
+                np.random.default_rng(seed),
+                max_models,
+                refinements,
+            )
+            for b, r in zip(members, solved, strict=True):
+                results[b] = r
+    return results
 
-    cnt = counts[solvable]
+
+def _ransac_group(
+    src: list[np.ndarray],
+    dst: list[np.ndarray],
+    cnt: np.ndarray,
+    iterations: int,
+    size: int,
+    edge_ratio: float,
+    inlier_m: float,
+    rng: np.random.Generator,
+    max_models: int | None,
+    refinements: int,
+) -> list[RansacResult]:
+    """``ransac_rigid_batch`` for sets of at least ``size`` matches each, padded into one array."""
     kmax = int(cnt.max())
-    bsz = solvable.size
+    bsz = len(src)
     s_pad = np.zeros((bsz, kmax, 3))
     d_pad = np.zeros((bsz, kmax, 3))
     valid = np.arange(kmax)[None, :] < cnt[:, None]
-    for row, b in enumerate(solvable):
-        s_pad[row, : cnt[row]] = src[b]
-        d_pad[row, : cnt[row]] = dst[b]
+    for row in range(bsz):
+        s_pad[row, : cnt[row]] = src[row]
+        d_pad[row, : cnt[row]] = dst[row]
 
-    rng = np.random.default_rng(seed)
-    size = int(min(sample_size, cnt.min()))
     idx = _draw_samples(rng, cnt, iterations, size)  # (B, H, S)
-    rows = np.arange(bsz)[:, None, None]
+    rows = np.arange(bsz)[:, None]
     # Edge-length check on every pair of the sample, looked up in a per-set table of which match
     # pairs keep their distance (min/max >= edge_ratio); coincident points (0/0) fail it.
     ds, dd = _distances(s_pad), _distances(d_pad)
@@ -125,7 +154,7 @@ def ransac_rigid_batch(
         compatible = np.minimum(ds, dd) / np.maximum(ds, dd) >= edge_ratio
     keep = np.ones(idx.shape[:2], dtype=bool)
     for a, b in zip(*np.triu_indices(size, k=1), strict=True):
-        keep &= compatible[rows[..., 0], idx[..., a], idx[..., b]]
+        keep &= compatible[rows, idx[..., a], idx[..., b]]
     if max_models is not None:
         keep &= np.cumsum(keep, axis=1) <= max_models
     bi, hi = np.nonzero(keep)
@@ -159,9 +188,7 @@ def ransac_rigid_batch(
         best_tf[sel] = refit[better]
         best_in[sel] = inl[better]
 
-    for row, b in enumerate(solvable):
-        results[b] = RansacResult(best_tf[row], best_in[row, : cnt[row]].copy())
-    return results  # type: ignore[return-value]
+    return [RansacResult(best_tf[row], best_in[row, : cnt[row]].copy()) for row in range(bsz)]
 
 
 def ransac_rigid(
@@ -175,4 +202,6 @@ def ransac_rigid(
     max_models: int | None = 256,
 ) -> RansacResult:
     """RANSAC for one correspondence set; see ``ransac_rigid_batch``."""
-    return ransac_rigid_batch([src], [dst], iterations, sample_size, edge_ratio, inlier_m, seed, max_models)[0]
+    return ransac_rigid_batch([src], [dst], iterations, sample_size, edge_ratio, inlier_m, seed, max_models)[
+        0
+    ]

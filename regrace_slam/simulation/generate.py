@@ -89,7 +89,7 @@ def build_scenario(
         plan = poses_plan(poses, period * np.arange(len(poses)), rng)
         world = build_world(plan.roads, plan.bbox, rng)
         traj = plan.trajectory
-        lane = 3.2
+        lane = 3.0
         source = {"trajectory_file": trajectory_file.name, "calib_file": calib.name if calib else None}
         per_km = 8.0
     else:

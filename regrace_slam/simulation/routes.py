@@ -14,6 +14,7 @@ from regrace_slam.simulation.layout import GroundLayout, Road, resample_polyline
 from regrace_slam.simulation.trajectory import Trajectory, with_end_extrapolation
 
 MOUNT_HEIGHT_M = 1.73  # HDL-64E above the road on the KITTI car
+LANE_OFFSET_M = 1.5  # from the centreline of a street laid along a given trajectory to the car
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ PRESETS: dict[str, Preset] = {
     ),
     # About KITTI 00's 3.7 km, with revisits of both kinds.
     "kitti-like": Preset(
-        "kitti-like", (6, 4), (75.0, 115.0),
+        "kitti-like", (6, 4), (68.0, 104.0),
         tuple(
             _loop(0, 0, 5, 3)
             + [(1, 0), (2, 0), (2, 1), (2, 2), (3, 2), (4, 2), (4, 1), (4, 0), (5, 0), (5, 1), (5, 2), (5, 3),
@@ -191,7 +192,8 @@ def time_lane_path(lane_path: np.ndarray, layout: GroundLayout, cruise: float, r
 
 def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -> RoutePlan:
     """Streets laid along a given trajectory (LiDAR frame poses), with side streets branching off."""
-    ground = poses[:, :3, 3] - MOUNT_HEIGHT_M * poses[:, :3, 2]
+    # The car keeps to the right lane: the centreline runs 1.5 m to its left.
+    ground = poses[:, :3, 3] - MOUNT_HEIGHT_M * poses[:, :3, 2] + LANE_OFFSET_M * poses[:, :3, 1]
     pts, s = resample_polyline(ground, 1.0)
     # Drop the samples of revisited stretches: the street is already there from the first pass.
     tree = cKDTree(pts[:, :2])
@@ -202,9 +204,9 @@ def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -
     roads: list[Road] = []
 
     def street(xy3: np.ndarray) -> Road:
-        hw = rng.uniform(4.0, 5.5)
+        hw = rng.uniform(3.6, 4.6)
         return Road(points=xy3, half_width=hw, sidewalk=rng.uniform(1.6, 3.0),
-                    parking=bool(rng.random() < 0.55), trees=bool(rng.random() < 0.65))
+                    parking=bool(rng.random() < 0.45), trees=bool(rng.random() < 0.75))
 
     edges = np.flatnonzero(np.diff(np.r_[0, fresh.astype(np.int8), 0]))
     for a, b in zip(edges[::2], edges[1::2], strict=True):

@@ -164,3 +164,11 @@ def build_sequence_cache(
     if not ids:
         raise InputError(seq_dir, "the sequence is too short to build a single submap")
     return write_index(cache_dir, sequence.name, ids, poses, times, files, fingerprint)
+
+
+def cache_folder(cache_root: str | Path, seq_dir: str | Path) -> Path:
+    """A cache folder of its own for each sequence folder (KITTI sequences of different roots share
+    names such as ``00``)."""
+    seq_dir = Path(seq_dir).resolve()
+    digest = hashlib.sha256(str(seq_dir).encode()).hexdigest()[:8]
+    return Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{digest}"

@@ -38,7 +38,7 @@ def _solve(cfg: BackendConfig, fraction: float, max_iterations: int):
     n_false = int(round(fraction * problem.graph.size()))
     false = _false_loops(n_false, len(ids), loops[0][3], seed=int(fraction * 100))
     false_handles = {graph.add_loop(*loop) for loop in false}
-    removed = {loop.handle for loop in graph.optimize_batch(max_iterations)}
+    removed = set(graph.optimize_batch(max_iterations))
     _, est = graph.estimate_array()
     return ate_rmse(est, sphere2500_groundtruth()), removed, true_handles, false_handles
 
@@ -50,7 +50,8 @@ def test_default_robust_setting_survives_false_loops(fraction):
     assert ate <= 0.19
     assert false_handles <= removed  # every false loop found
     assert len(removed & true_handles) <= 0.01 * len(true_handles)
-    # Plain least squares on the same graph, five Levenberg-Marquardt iterations from the same start.
+    # Plain least squares on the same graph from the same start: two Levenberg-Marquardt iterations
+    # already land tens of metres off (run to convergence it also ends tens of metres off, slowly).
     plain = BackendConfig(robust_kernel="none", gnc_verification=False)
-    ate_plain, *_ = _solve(plain, fraction, max_iterations=5)
+    ate_plain, *_ = _solve(plain, fraction, max_iterations=2)
     assert ate_plain > 2.0

@@ -99,3 +99,13 @@ def test_bad_g2o_files_raise_input_error(tmp_path, content, problem):
 def test_missing_g2o_file_raises_input_error(tmp_path):
     with pytest.raises(InputError, match="not found"):
         read_g2o(tmp_path / "nope.g2o")
+
+
+def test_two_dimensional_export_round_trips(tmp_path):
+    problem = read_g2o(posegraph_file("intel.g2o"))
+    solution, error = solve_batch(problem)
+    out = tmp_path / "intel_solved.g2o"
+    write_g2o(out, problem.graph, solution)
+    back = read_g2o(out)
+    assert not back.is3d and back.graph.size() == problem.graph.size()
+    assert back.graph.error(back.initial) == pytest.approx(error, rel=1e-2)  # the file keeps 6 digits

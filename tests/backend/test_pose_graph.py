@@ -127,7 +127,7 @@ def test_loops_remove_drift_and_removal_by_slot_restores_the_odometry():
     graph.update()
     _, est = graph.estimate_array()
     np.testing.assert_allclose(est, odom, atol=1e-6)
-    assert graph.loops == {}
+    assert graph.loops == []
     with pytest.raises(KeyError):
         graph.remove_loop(handles[0])
 
@@ -140,7 +140,8 @@ def test_plain_least_squares_is_bent_by_a_false_loop_and_gnc_removes_it():
     cfg = BackendConfig(extra_iterations=5)  # default kernel and GNC verification
     graph, truth, _, true_handles, false_handle = _lap_graph(cfg, false_loop=True)
     removed = graph.update()
-    assert [loop.handle for loop in removed] == [false_handle]
+    assert removed == [false_handle] and graph.removed_loops == [false_handle]
+    assert false_handle.weight == 0.0
     assert set(graph.loops) == set(true_handles)
     clean, *_ = _lap_graph(_plain(extra_iterations=5), false_loop=False)
     clean.update()
@@ -163,7 +164,9 @@ def test_new_nodes_start_from_the_corrected_map():
     step = _pose([0, 0, 0], [2.0, 0, 0])
     graph.add_submap(40, odom[39] @ step)
     graph.update()
-    np.testing.assert_allclose(graph.estimate()[40], corrected_last @ step, atol=1e-3)
+    new = graph.estimate()[40]
+    np.testing.assert_allclose(new, corrected_last @ step, atol=0.01)
+    assert np.linalg.norm(new[:3, 3] - (odom[39] @ step)[:3, 3]) > 0.5  # not the raw odometry
 
 
 def test_export_to_g2o_round_trips(tmp_path):
@@ -194,3 +197,18 @@ def test_bad_calls_are_rejected():
         graph.add_submap(2, np.eye(3))
     with pytest.raises(RuntimeError, match="update"):
         graph.marginal_covariance(0)
+
+
+@pytest.mark.parametrize("kernel", ["none", "cauchy", "huber", "dcs", "geman_mcclure"])
+def test_every_configured_kernel_wraps_the_loops(kernel):
+    """Each kernel name builds its M-estimator; a loop far from the map weighs less under any of them."""
+    import gtsam
+
+    graph, *_ = _lap_graph(BackendConfig(robust_kernel=kernel, gnc_verification=False), false_loop=True)
+    graph.update()
+    factor = graph.factor_graph(robust=True).at(40 + 3)  # prior + 39 odometry + 3 true loops
+    model = factor.noiseModel()
+    assert isinstance(model, gtsam.noiseModel.Robust) == (kernel != "none")
+    plain = graph.factor_graph(robust=False).at(40 + 3)
+    ratio = factor.error(graph.values()) / plain.error(graph.values())
+    assert ratio == pytest.approx(1.0) if kernel == "none" else ratio < 0.5

@@ -168,8 +168,9 @@ def test_ate_ignores_a_rigid_offset_but_not_a_distortion():
     noisy = moved.copy()
     noisy[:, :3, 3] += rng.normal(0, 0.1, (300, 3))
     assert ate_rmse(noisy, gt) == pytest.approx(0.1 * np.sqrt(3), rel=0.1)
-    align = umeyama_align(moved[:, :3, 3], gt[:, :3, 3])
-    np.testing.assert_allclose(align.matrix, np.linalg.inv(offset), atol=1e-9)
+    R, t = umeyama_align(moved[:, :3, 3], gt[:, :3, 3])
+    np.testing.assert_allclose(R, np.linalg.inv(offset)[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(t, np.linalg.inv(offset)[:3, 3], atol=1e-9)
 
 
 def test_mismatched_lengths_are_rejected():

@@ -81,6 +81,9 @@ def test_empty_database_and_mismatched_features():
     objects, desc = observe(world, pose(0.0, 50, 50), rng, 0)
     det = detector.detect(desc, objects, timestamp=0.0)
     assert det.candidate_id == -1 and not det.is_revisit and det.candidates == []
+    detector.add(desc, objects, 0.0)
+    with pytest.raises(ValueError, match="already"):
+        detector.add(desc, objects, 1.0)
     desc.object_features = desc.object_features[:-1]
     with pytest.raises(ValueError, match="object features"):
         detector.add(desc, objects, 0.0)

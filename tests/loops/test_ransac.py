@@ -93,3 +93,17 @@ def test_batch_handles_sets_of_different_sizes_and_too_few_matches():
         np.testing.assert_allclose(r.transform, t, atol=1e-6)
         assert r.inliers.all()
     assert res[2].num_inliers == 0  # two matches cannot fix a rigid transform
+
+
+def test_a_small_set_does_not_change_the_others_in_its_batch():
+    rng = np.random.default_rng(10)
+    truth = random_transform(rng)
+    src = rng.uniform(-30, 30, (20, 3))
+    dst = apply(truth, src)
+    dst[:8] = rng.uniform(-30, 30, (8, 3))  # 40 % outliers
+    three = rng.uniform(-30, 30, (3, 3))
+    alone = ransac_rigid(src, dst, iterations=400, seed=4)
+    batch = ransac_rigid_batch([three, src], [apply(truth, three), dst], iterations=400, seed=4)
+    np.testing.assert_array_equal(batch[1].transform, alone.transform)
+    np.testing.assert_array_equal(batch[1].inliers, alone.inliers)
+    np.testing.assert_allclose(batch[0].transform, truth, atol=1e-6)  # three matches: solved exactly

@@ -70,8 +70,12 @@ def test_collate_rotations_rotate_everything(street):
 
 def test_collate_errors():
     small = SubmapObjects(
-        0, np.zeros((2, 3), np.float32), np.zeros((2, 32, 3), np.float32), np.zeros((2, 32, 3), np.float32),
-        np.zeros(2, np.uint16), np.ones(2, np.int64),
+        0,
+        np.zeros((2, 3), np.float32),
+        np.zeros((2, 32, 3), np.float32),
+        np.zeros((2, 32, 3), np.float32),
+        np.zeros(2, np.uint16),
+        np.ones(2, np.int64),
     )
     with pytest.raises(ValueError, match="needs 64"):
         collate([small], 1.0, 64)
@@ -81,8 +85,12 @@ def test_collate_errors():
 
 def test_empty_submaps_are_allowed():
     empty = SubmapObjects(
-        7, np.zeros((0, 3), np.float32), np.zeros((0, 64, 3), np.float32), np.zeros((0, 64, 3), np.float32),
-        np.zeros(0, np.uint16), np.zeros(0, np.int64),
+        7,
+        np.zeros((0, 3), np.float32),
+        np.zeros((0, 64, 3), np.float32),
+        np.zeros((0, 64, 3), np.float32),
+        np.zeros(0, np.uint16),
+        np.zeros(0, np.int64),
     )
     b = collate([empty, empty], 1.0, 64)
     assert b.num_objects == 0 and b.num_submaps == 2

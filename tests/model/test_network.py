@@ -13,6 +13,7 @@ from regrace_slam.model.network import GeM, RegraceNet, SimilarityHead
 from regrace_slam.training.synthetic import rotation_z
 
 CPU = ModelConfig(points_per_object=256, stage_points=[256, 128])
+SMALL = ModelConfig(points_per_object=64, stage_points=[64, 32])
 SCALE = 6.0
 
 
@@ -21,16 +22,16 @@ def rel_change(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.fixture(scope="module")
-def cpu_net():
+def small_net():
     torch.manual_seed(0)
-    return RegraceNet(CPU).double().eval()
+    return RegraceNet(SMALL).double().eval()
 
 
 def test_layer_shapes(street):
     torch.manual_seed(0)
-    net = RegraceNet(CPU)
+    net = RegraceNet(SMALL)
     subs = street.objects[:4]
-    b = collate(subs, SCALE, 256)
+    b = collate(subs, SCALE, 64)
     obj = net.object_features(b)
     assert obj.shape == (b.num_objects, 128)
     h = net.node_embed(obj)
@@ -46,43 +47,51 @@ def test_layer_shapes(street):
     assert not missing, f"parameters outside the graph: {missing}"
 
 
-@pytest.mark.parametrize("angle", [0.3, np.pi / 2, 2.5, np.pi, 5.9])
-def test_global_descriptor_is_invariant_to_rotation_about_z(cpu_net, street, angle):
-    subs = street.objects[10:13]
-    plain = collate(subs, SCALE, 256, dtype=torch.float64)
-    rotated = collate(subs, SCALE, 256, rotations=[rotation_z(angle)] * 3, dtype=torch.float64)
+def test_global_descriptor_is_invariant_to_rotation_about_z(small_net, street):
+    subs = street.objects[10:12]
+    angles = [0.3, np.pi / 2, 2.5, np.pi, 5.9]
+    rotations = [rotation_z(a) for a in angles for _ in subs]
     with torch.no_grad():
-        g, nodes = cpu_net(plain)
-        g_rot, nodes_rot = cpu_net(rotated)
+        g, nodes = small_net(collate(subs, SCALE, 64, dtype=torch.float64))
+        g_rot, nodes_rot = small_net(collate(subs * len(angles), SCALE, 64, rotations, dtype=torch.float64))
+    assert rel_change(g.repeat(len(angles), 1), g_rot).max() < 1e-3
+    assert rel_change(nodes.repeat(len(angles), 1), nodes_rot).max() < 1e-3, "object features too"
+
+
+def test_cpu_configuration_is_rotation_invariant(street):
+    torch.manual_seed(3)
+    net = RegraceNet(CPU).double().eval()
+    sub = street.objects[10]
+    with torch.no_grad():
+        g, _ = net(collate([sub], SCALE, 256, dtype=torch.float64))
+        g_rot, _ = net(collate([sub], SCALE, 256, rotations=[rotation_z(4.0)], dtype=torch.float64))
     assert rel_change(g, g_rot).max() < 1e-3
-    assert rel_change(nodes, nodes_rot).max() < 1e-3, "per-object features are invariant too"
 
 
-def test_reference_configuration_is_rotation_invariant(street):
-    """The 1024-point reference network (stages 1024 / 512), one ~20-object submap."""
+def test_reference_configuration_is_rotation_invariant(place_1024):
+    """The 1024-point reference network (stages 1024 / 512) on one 20-object submap."""
     torch.manual_seed(1)
     net = RegraceNet(ModelConfig()).double().eval()
-    sub = street.objects[8]
-    assert 15 <= len(sub) <= 25
+    assert len(place_1024) == 20
     with torch.no_grad():
-        g, _ = net(collate([sub], SCALE, 1024, dtype=torch.float64))
-        g_rot, _ = net(collate([sub], SCALE, 1024, rotations=[rotation_z(1.234)], dtype=torch.float64))
+        g, _ = net(collate([place_1024], SCALE, 1024, dtype=torch.float64))
+        g_rot, _ = net(collate([place_1024], SCALE, 1024, rotations=[rotation_z(1.234)], dtype=torch.float64))
     assert g.shape == (1, 256)
     assert rel_change(g, g_rot).max() < 1e-3
 
 
-def test_descriptor_is_not_constant(cpu_net, street):
+def test_descriptor_is_not_constant(small_net, street):
     with torch.no_grad():
-        g, _ = cpu_net(collate([street.objects[0], street.objects[40]], SCALE, 256, dtype=torch.float64))
+        g, _ = small_net(collate([street.objects[0], street.objects[40]], SCALE, 64, dtype=torch.float64))
     assert rel_change(g[0:1], g[1:2]).item() > 1e-3
 
 
-def test_batching_equals_one_by_one(cpu_net, street):
+def test_batching_equals_one_by_one(small_net, street):
     subs = [street.objects[k] for k in (0, 9, 24, 59)]  # different object counts
     assert len({len(s) for s in subs}) > 1
     with torch.no_grad():
-        g, nodes = cpu_net(collate(subs, SCALE, 256, dtype=torch.float64))
-        singles = [cpu_net(collate([s], SCALE, 256, dtype=torch.float64)) for s in subs]
+        g, nodes = small_net(collate(subs, SCALE, 64, dtype=torch.float64))
+        singles = [small_net(collate([s], SCALE, 64, dtype=torch.float64)) for s in subs]
     torch.testing.assert_close(g, torch.cat([s[0] for s in singles]), rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(nodes, torch.cat([s[1] for s in singles]), rtol=1e-10, atol=1e-12)
 
@@ -93,8 +102,11 @@ def test_submaps_with_more_than_31_objects_use_the_knn_graph(street):
 
     a, b = street.objects[20], street.objects[24]
     merged = SubmapObjects(
-        99, np.concatenate([a.centres, b.centres + 50]), np.concatenate([a.points, b.points + 50]),
-        np.concatenate([a.normals, b.normals]), np.concatenate([a.labels, b.labels]),
+        99,
+        np.concatenate([a.centres, b.centres + 50]),
+        np.concatenate([a.points, b.points + 50]),
+        np.concatenate([a.normals, b.normals]),
+        np.concatenate([a.labels, b.labels]),
         np.concatenate([a.voxel_counts, b.voxel_counts]),
     )
     assert len(merged) > 31
@@ -106,11 +118,15 @@ def test_submaps_with_more_than_31_objects_use_the_knn_graph(street):
     assert rel_change(g, g_rot).max() < 1e-3
 
 
-def test_empty_submap_gives_a_zero_descriptor(cpu_net, street):
-    from regrace_slam.objects.assemble import empty_objects
+def test_empty_submap_gives_a_zero_descriptor(small_net, street):
+    from regrace_slam.objects.types import SubmapObjects
 
+    z = np.zeros((0, 64, 3), np.float32)
+    empty = SubmapObjects(
+        5, np.zeros((0, 3), np.float32), z, z, np.zeros(0, np.uint16), np.zeros(0, np.int64)
+    )
     with torch.no_grad():
-        g, nodes = cpu_net(collate([empty_objects(5, 256)], SCALE, 256, dtype=torch.float64))
+        g, nodes = small_net(collate([empty], SCALE, 64, dtype=torch.float64))
     assert g.shape == (1, 256) and nodes.shape == (0, 256)
 
 

@@ -79,7 +79,9 @@ def test_invariant_features_do_not_change_under_3d_rotation(objects):
     pts, normals = objects
     centre, cn = pts[:, :32], normals[:, :32]
     knn = torch.cdist(centre, pts).topk(16, largest=False).indices
-    feats, order = rotation_invariant_features(centre, cn, gather_points(pts, knn), gather_points(normals, knn))
+    feats, order = rotation_invariant_features(
+        centre, cn, gather_points(pts, knn), gather_points(normals, knn)
+    )
     r = random_rotation(np.random.default_rng(2))
     pts_r, normals_r = rotate(pts, r), rotate(normals, r)
     feats_r, order_r = rotation_invariant_features(

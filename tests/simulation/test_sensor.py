@@ -9,6 +9,7 @@ import open3d as o3d
 from regrace_slam.config import SimulationConfig
 from regrace_slam.semantics import RAW_NAMES
 from regrace_slam.simulation.generate import lidar_model
+from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT
 from regrace_slam.simulation.sensor import LidarSimulator, hdl64e_elevations
 from regrace_slam.simulation.trajectory import Trajectory
 
@@ -50,13 +51,21 @@ def test_static_scan_lies_on_the_world_surfaces(tiny_scenario):
     sim = LidarSimulator(world, lidar_model(cfg), seed=0)
     pose = traj.scan_poses()[30]
     still = Trajectory(np.array([0.0, 1.0]), np.stack([pose, pose]), np.array([0.5]))
-    points, _ = sim.scan(still, 0)
-    world_pts = points[:, :3] @ pose[:3, :3].T + pose[:3, 3]
+    points, labels = sim.scan(still, 0)
+    world_pts = (points[:, :3] @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(world.mesh.vertices), o3d.core.Tensor(world.mesh.faces))
-    dist = scene.compute_distance(o3d.core.Tensor(world_pts.astype(np.float32))).numpy()
+    dist = scene.compute_distance(o3d.core.Tensor(world_pts)).numpy()
     assert np.percentile(dist, 95) < 0.05
     assert np.median(dist) < 0.025
+    # Row by row, a point's label is the class of the surface it lies on.
+    prim = scene.compute_closest_points(o3d.core.Tensor(world_pts))["primitive_ids"].numpy().astype(np.int64)
+    surface = world.mesh.semantic[prim].astype(np.int64)
+    ground = surface == GROUND_FROM_LAYOUT
+    surface[ground] = world.layout.label_at(world_pts[ground, :2])
+    assert np.mean(surface == (labels & 0xFFFF)) > 0.97
+    inst = world.mesh.instance[prim]
+    assert np.mean(inst[~ground] == (labels[~ground] >> 16)) > 0.97
 
 
 def test_consecutive_scans_register_to_the_ground_truth_motion(tiny_simulator):
