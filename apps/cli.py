@@ -30,6 +30,7 @@ COMMAND_MODULES = (
     "apps.run",
     "apps.evaluate",
     "apps.simulate",
+    "apps.train",
 )
 
 for _module in COMMAND_MODULES:

@@ -194,6 +194,9 @@ def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -
     """Streets laid along a given trajectory (LiDAR frame poses), with side streets branching off."""
     # The car keeps to the right lane: the centreline runs 1.5 m to its left.
     ground = poses[:, :3, 3] - MOUNT_HEIGHT_M * poses[:, :3, 2] + LANE_OFFSET_M * poses[:, :3, 1]
+    # The streets go on beyond the ends of the route (and a route that hardly moves still has one).
+    head, tail = poses[0, :3, 0] * [1, 1, 0], poses[-1, :3, 0] * [1, 1, 0]
+    ground = np.concatenate([ground[:1] - 40.0 * head, ground, ground[-1:] + 40.0 * tail])
     pts, s = resample_polyline(ground, 1.0)
     # Drop the samples of revisited stretches: the street is already there from the first pass.
     tree = cKDTree(pts[:, :2])
