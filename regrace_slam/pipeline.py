@@ -109,6 +109,7 @@ class _LoopState:
     objects: dict[int, SubmapObjects] = field(default_factory=dict)
     anchors: dict[int, int] = field(default_factory=dict)
     loops: list[LoopRecord] = field(default_factory=list)
+    removed: list = field(default_factory=list)  # loops the back-end's verification took out
 
 
 class SlamPipeline:
@@ -233,10 +234,7 @@ class SlamPipeline:
             raise producer_error[0]
 
         t0 = time.perf_counter()
-        removed = []
-        if self.cfg.backend.gnc_verification and any(lp.accepted for lp in loops):
-            removed_handles = graph.verify_loops()
-            removed = self._mark_removed(loops, removed_handles)
+        removed = self._mark_removed(loops, state.removed)
         estimate = graph.estimate()
         timer.add("backend", time.perf_counter() - t0)
 
@@ -245,7 +243,11 @@ class SlamPipeline:
             anchors = np.array([s.anchor_scan for s in submaps])
             submap_odom = np.stack([s.odometry_pose for s in submaps])
             submap_slam = np.stack([estimate[s.id] for s in submaps])
-            slam = interpolate_scan_poses(odometry, anchors, submap_odom, submap_slam)
+            # Windows of different length can share a middle scan: interpolate over distinct anchors.
+            order = np.argsort(anchors, kind="stable")
+            _, first = np.unique(anchors[order], return_index=True)
+            keep = order[first]
+            slam = interpolate_scan_poses(odometry, anchors[keep], submap_odom[keep], submap_slam[keep])
         else:
             submap_slam = np.zeros((0, 4, 4))
             slam = odometry.copy()
@@ -311,7 +313,7 @@ class SlamPipeline:
             if detection.is_revisit:
                 st.loops.append(self._register(pending, objects, detection, st))
         t0 = time.perf_counter()
-        st.graph.update()
+        st.removed.extend(st.graph.update())
         st.timer.add("backend", time.perf_counter() - t0)
         if descriptor is not None:
             st.detector.add(descriptor, objects, pending.timestamp)
