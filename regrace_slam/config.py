@@ -152,7 +152,8 @@ class BackendConfig(Section):
     gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 quantile of an inlier's cost")
     gnc_max_iterations: int = Field(100, ge=1)
     # A batch of more than gnc_gate_min_loops unverified loops is first gated: loops whose cost at the
-    # current estimate exceeds gnc_gate_factor times the inlier threshold are rejected before GNC.
+    # current estimate exceeds gnc_gate_factor times the inlier threshold are set aside before GNC
+    # and come back only if the verified solution satisfies them.
     gnc_gate_min_loops: int = Field(50, ge=0)
     gnc_gate_factor: float = Field(100.0, gt=1)
     gnc_inner_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations per GNC step")
