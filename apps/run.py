@@ -161,13 +161,21 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed"),
     ) -> None:
         """Simulate the 'town' preset and run full SLAM on it."""
-        from regrace_slam.simulation import simulate_sequence
+        from regrace_slam.config import SimulationConfig
+        from regrace_slam.simulation.generate import simulate
 
         data = out / "data"
         seq_dir = data / "sequences" / "00"
         if not (seq_dir / "poses.txt").is_file():
             console.print(f"[bold]simulating[/] the 'town' preset into {data}")
-            simulate_sequence(data, route="town", seed=seed, sequence="00", progress=True)
+            with _progress() as progress:
+                task = progress.add_task("simulate", total=None, rate="", info="")
+                simulate(
+                    data,
+                    SimulationConfig(seed=seed, route="town", sequence="00"),
+                    route="town",
+                    progress=lambda done, total: progress.update(task, completed=done, total=total),
+                )
         run_slam(seq_dir, out / "run", None, None, None, None, resume=True)
 
     @app.command("map")
@@ -190,10 +198,9 @@ def register(app: typer.Typer) -> None:
             task = progress.add_task("map", total=poses.shape[0], rate="", info="")
             count = write_map(
                 run_dir / "map.ply",
-                _Prefix(sequence, poses.shape[0]),
+                sequence,
                 poses,
                 voxel,
                 progress=lambda k: progress.advance(task, k),
             )
         console.print(f"{run_dir / 'map.ply'}: {count} points")
-

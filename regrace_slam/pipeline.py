@@ -187,10 +187,11 @@ class SlamPipeline:
                         if odo_cache is not None and (i + 1) % 100 == 0:
                             odo_cache.save(odom.poses)
                     t1 = time.perf_counter()
-                    for p in builder.add_pending(frame, pose):
-                        pending_q.put(p)
+                    closed = builder.add_pending(frame, pose)
                     timer.add("odometry", t1 - t0)
                     timer.add("submap", time.perf_counter() - t1)
+                    for p in closed:
+                        pending_q.put(p)
                     scans_done[0] = i + 1
                 if odo_cache is not None:
                     odo_cache.save(odom.poses)

@@ -1,0 +1,179 @@
+"""The SLAM job end to end on the simulator's 'tiny' preset: files, metrics keys, determinism,
+and an interrupted run resumed to the same result."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from regrace_slam.config import Config, SimulationConfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+METRICS_SHAPE = {
+    "sequence": None,
+    "scans": None,
+    "submaps": None,
+    "odometry": {"ate_rmse_m", "kitti_t_err_pct", "kitti_r_err_deg_100m"},
+    "slam": {"ate_rmse_m", "kitti_t_err_pct", "kitti_r_err_deg_100m"},
+    "loops": {"accepted", "true", "false", "removed"},
+    "timing_ms": {
+        "odometry_per_scan",
+        "submap_per_scan",
+        "descriptor_per_submap",
+        "rerank_per_submap",
+        "registration_per_loop",
+        "backend_per_submap",
+    },
+    "wall_s": None,
+    "peak_rss_mb": None,
+}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    from regrace_slam.simulation.generate import simulate
+
+    root = tmp_path_factory.mktemp("tiny")
+    simulate(root, SimulationConfig(seed=3, route="tiny", plot=False), route="tiny")
+    return root / "sequences" / "00"
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory) -> Path:
+    """The shipped weights when present, else an untrained network (the plumbing is the same)."""
+    from regrace_slam.model.weights import DEFAULT_WEIGHTS, save_weights
+
+    if DEFAULT_WEIGHTS.is_file():
+        return DEFAULT_WEIGHTS
+    import torch
+
+    from regrace_slam.model.network import RegraceNet
+    from regrace_slam.model.presets import cpu_config
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "untrained.pt"
+    save_weights(path, RegraceNet(cpu_config(Config()).model), scale=10.0)
+    return path
+
+
+def _cli(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "apps.cli", *args], cwd=REPO, capture_output=True, text=True, **kw
+    )
+
+
+@pytest.fixture(scope="module")
+def run_dir(tiny, weights, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    res = _cli("run", str(tiny), "--out", str(out), "--weights", str(weights), timeout=900)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return out
+
+
+def test_run_writes_every_output(run_dir):
+    for name in (
+        "poses_odometry.txt",
+        "poses_slam.txt",
+        "poses_odometry_camera.txt",
+        "poses_slam_camera.txt",
+        "poses_odometry.tum",
+        "poses_slam.tum",
+        "loops.csv",
+        "graph.g2o",
+        "map.ply",
+        "trajectory.png",
+        "errors.png",
+        "config.yaml",
+        "metrics.json",
+    ):
+        assert (run_dir / name).is_file() and (run_dir / name).stat().st_size > 0, name
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert set(metrics) == set(METRICS_SHAPE)
+    for key, sub in METRICS_SHAPE.items():
+        if sub is not None:
+            assert set(metrics[key]) == sub, key
+    slam = np.loadtxt(run_dir / "poses_slam.txt")
+    assert slam.shape == (metrics["scans"], 12)
+    assert metrics["submaps"] >= 5
+    assert metrics["odometry"]["ate_rmse_m"] is not None  # the simulator gives ground truth
+
+
+def test_same_inputs_give_the_same_trajectory(run_dir, tiny, weights, tmp_path):
+    res = _cli("run", str(tiny), "--out", str(tmp_path), "--weights", str(weights), "--no-map", timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    a = np.loadtxt(run_dir / "poses_slam.txt")
+    b = np.loadtxt(tmp_path / "poses_slam.txt")
+    assert np.abs(a - b).max() < 1e-6
+
+
+def test_killed_run_resumes_to_the_same_result(run_dir, tiny, weights, tmp_path):
+    args = [
+        sys.executable,
+        "-m",
+        "apps.cli",
+        "run",
+        str(tiny),
+        "--out",
+        str(tmp_path),
+        "--weights",
+        str(weights),
+        "--no-map",
+    ]
+    proc = subprocess.Popen(
+        args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    cache = tmp_path / "cache" / "submaps"
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if cache.is_dir() and len(list(cache.glob("*.npz"))) >= 3:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run finished before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (tmp_path / "metrics.json").exists()
+    res = _cli(
+        "run",
+        str(tiny),
+        "--out",
+        str(tmp_path),
+        "--weights",
+        str(weights),
+        "--no-map",
+        "--resume",
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    a = np.loadtxt(run_dir / "poses_slam.txt")
+    b = np.loadtxt(tmp_path / "poses_slam.txt")
+    assert np.abs(a - b).max() < 1e-6
+
+
+def test_folder_of_bare_scans_runs(tiny, weights, tmp_path):
+    bare = tmp_path / "scans"
+    bare.mkdir()
+    for f in sorted((tiny / "velodyne").glob("*.bin"))[:40]:
+        (bare / f.name).symlink_to(f)
+    res = _cli(
+        "run", str(bare), "--out", str(tmp_path / "out"), "--weights", str(weights), "--no-map", timeout=900
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["odometry"]["ate_rmse_m"] is None and metrics["loops"]["true"] is None
+    assert metrics["scans"] == 40
+
+
+def test_bad_sequence_is_one_error_line(tmp_path):
+    res = _cli("run", str(tmp_path / "missing"), "--out", str(tmp_path / "out"))
+    assert res.returncode == 2
+    assert "does not exist" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "out" / "metrics.json").exists()
