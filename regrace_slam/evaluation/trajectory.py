@@ -172,10 +172,15 @@ def kitti_segments(
     Tr: np.ndarray | None = None,
     lengths_m: tuple[float, ...] = KITTI_SEGMENT_LENGTHS_M,
     step_frames: int = KITTI_STEP_FRAMES,
+    segment_end: str = "first_beyond",
 ) -> KittiSegments:
     """All KITTI segments: from every ``step_frames``-th frame, the first frame farther than L metres
     along the reference path, for each L. With ``Tr`` the poses are LiDAR-frame and scored in the
-    camera frame, as KITTI's leaderboard scores them."""
+    camera frame, as KITTI's leaderboard scores them.
+
+    ``segment_end="nearest"`` ends a segment at the frame whose path distance is nearest to L
+    (within 10 %), as evo's RPE with path-length pairs from the reference does; the default is
+    the devkit's rule, which the published leaderboard figures use."""
     est, gt = _check_pair(est, gt)
     if Tr is not None:
         est, gt = to_camera_frame(est, Tr), to_camera_frame(gt, Tr)
@@ -183,10 +188,20 @@ def kitti_segments(
     first = np.arange(0, len(gt), step_frames)
     lengths = np.asarray(lengths_m, dtype=np.float64)
     # Last frame: the first whose distance exceeds dist[first] + L (devkit's lastFrameFromSegmentLength).
-    last = np.searchsorted(dist, dist[first][:, None] + lengths[None, :], side="right")
-    first_b = np.broadcast_to(first[:, None], last.shape)
-    length_b = np.broadcast_to(lengths[None, :], last.shape)
-    ok = last < len(gt)
+    target = dist[first][:, None] + lengths[None, :]
+    first_b = np.broadcast_to(first[:, None], target.shape)
+    length_b = np.broadcast_to(lengths[None, :], target.shape)
+    if segment_end == "first_beyond":
+        last = np.searchsorted(dist, target, side="right")
+        ok = last < len(gt)
+    elif segment_end == "nearest":
+        above = np.minimum(np.searchsorted(dist, target, side="left"), len(gt) - 1)
+        below = np.minimum(np.maximum(above - 1, first_b + 1), len(gt) - 1)
+        pick_below = np.abs(dist[below] - target) <= np.abs(dist[above] - target)
+        last = np.where(pick_below, below, above)
+        ok = (last > first_b) & (np.abs(dist[last] - target) <= 0.1 * length_b)
+    else:
+        raise ValueError(f"segment_end must be 'first_beyond' or 'nearest', not {segment_end!r}")
     first_v, last_v, length_v = first_b[ok], last[ok], length_b[ok]
     if len(first_v) == 0:
         return KittiSegments(first_v, last_v, length_v, np.zeros(0), np.zeros(0))
@@ -199,10 +214,11 @@ def kitti_errors(
     gt: np.ndarray,
     Tr: np.ndarray | None = None,
     lengths_m: tuple[float, ...] = KITTI_SEGMENT_LENGTHS_M,
+    segment_end: str = "first_beyond",
 ) -> tuple[float, float]:
     """KITTI odometry metric: (mean translational error in %, mean rotational error in deg/100 m)
     over all segments. NaN when the trajectory is shorter than the shortest segment."""
-    seg = kitti_segments(est, gt, Tr, lengths_m)
+    seg = kitti_segments(est, gt, Tr, lengths_m, segment_end=segment_end)
     if len(seg.t_err) == 0:
         return float("nan"), float("nan")
     return float(100.0 * seg.t_err.mean()), float(np.degrees(seg.r_err.mean()) * 100.0)

@@ -82,8 +82,12 @@ def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
     evo_ratios, matched = [], 0
     for L in (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0):
         evo_rpe = metrics.RPE(
-            metrics.PoseRelation.translation_part, delta=L, delta_unit=metrics.Unit.meters,
-            rel_delta_tol=0.1, all_pairs=True, pairs_from_reference=True,
+            metrics.PoseRelation.translation_part,
+            delta=L,
+            delta_unit=metrics.Unit.meters,
+            rel_delta_tol=0.1,
+            all_pairs=True,
+            pairs_from_reference=True,
         )
         evo_rpe.process_data((traj_ref, traj_est))
         pairs = filters.filter_pairs_by_path(traj_ref.poses_se3, L, 0.1 * L, all_pairs=True)
@@ -100,6 +104,31 @@ def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
     # The published devkit figure of ORB-SLAM2 stereo on 00 is 0.70 % and 0.25 deg/100 m.
     assert t_pct == pytest.approx(0.70, abs=0.01)
     assert r_deg == pytest.approx(0.25, abs=0.01)
+
+
+def test_kitti_translation_error_with_evo_segment_ends_matches_evo(orb_and_gt):
+    """Ending segments where evo does (the frame nearest to L metres), the KITTI t_err is evo's RPE
+    over path-length pairs from the reference, divided by L, averaged over segments starting every
+    10th frame."""
+    from evo.core import filters, metrics
+
+    est, gt = orb_and_gt
+    traj_est, traj_ref = _evo_paths(est, gt)
+    ratios = []
+    for L in (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0):
+        evo_rpe = metrics.RPE(
+            metrics.PoseRelation.translation_part,
+            delta=L,
+            delta_unit=metrics.Unit.meters,
+            rel_delta_tol=0.1,
+            all_pairs=True,
+            pairs_from_reference=True,
+        )
+        evo_rpe.process_data((traj_ref, traj_est))
+        pairs = filters.filter_pairs_by_path(traj_ref.poses_se3, L, 0.1 * L, all_pairs=True)
+        ratios += [err / L for (i, _), err in zip(pairs, evo_rpe.error, strict=True) if i % 10 == 0]
+    t_pct, _ = kitti_errors(est, gt, segment_end="nearest")
+    assert t_pct == pytest.approx(100.0 * np.mean(ratios), rel=1e-3)
 
 
 def test_kitti_errors_use_the_camera_frame_when_calibrated(orb_and_gt):
