@@ -103,3 +103,14 @@ class SimilarityHead(nn.Module):
 
     def probability(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.forward(a, b))
+
+    def all_pairs(self, desc: torch.Tensor) -> torch.Tensor:
+        """(N, N) logits of every ordered pair of ``desc`` (N, D). The bilinear term costs one product
+        per descriptor instead of one per pair: N D^2 K instead of N^2 D^2 K multiplications."""
+        n, d = desc.shape
+        k = self.bilinear.shape[0]
+        left = (desc @ self.bilinear.permute(1, 0, 2).reshape(d, k * d)).view(n, k, d)
+        t = torch.einsum("ikd,jd->ijk", left, desc)
+        lin = self.linear.weight  # (K, 2D): V [a; b] = V_a a + V_b b
+        t = t + (desc @ lin[:, :d].T)[:, None, :] + (desc @ lin[:, d:].T)[None, :, :] + self.linear.bias
+        return self.fc(torch.relu(t)).squeeze(-1)

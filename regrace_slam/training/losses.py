@@ -39,5 +39,5 @@ def batch_hard_triplet_loss(
 def similarity_bce_loss(head: SimilarityHead, desc: torch.Tensor, same_place: torch.Tensor) -> torch.Tensor:
     """BCE of the head's score over every unordered pair of the batch (label: ``same_place``)."""
     i, j = torch.triu_indices(desc.shape[0], desc.shape[0], offset=1, device=desc.device)
-    logits = head(desc[i], desc[j])
+    logits = head.all_pairs(desc)[i, j]
     return F.binary_cross_entropy_with_logits(logits, same_place[i, j].to(logits.dtype))

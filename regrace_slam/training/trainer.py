@@ -84,7 +84,7 @@ class Trainer:
             return
         if stage == "main":
             params = list(self.net.parameters()) + list(self.head.parameters())
-            self._optimizer = torch.optim.Adam(params, lr=self.tc.lr)
+            self._optimizer = torch.optim.Adam(params, lr=self.tc.lr, fused=True)
             self._scheduler = torch.optim.lr_scheduler.MultiStepLR(
                 self._optimizer, lr_milestones(self.tc.epochs), gamma=0.1
             )
@@ -92,7 +92,7 @@ class Trainer:
             for p in self.net.encoder.parameters():
                 p.requires_grad_(False)
             params = [p for p in self.net.parameters() if p.requires_grad] + list(self.head.parameters())
-            self._optimizer = torch.optim.Adam(params, lr=self.tc.refine_lr)
+            self._optimizer = torch.optim.Adam(params, lr=self.tc.refine_lr, fused=True)
             self._scheduler = None
         self._stage = stage
 

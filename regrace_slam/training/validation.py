@@ -26,7 +26,7 @@ def place_recognition_recall(
     d_place = np.linalg.norm(xy[:, None] - xy[None, :], axis=-1)
     sq = (desc**2).sum(1)
     d_desc = np.sqrt(np.maximum(sq[:, None] + sq[None, :] - 2 * desc @ desc.T, 0.0))
-    database = t[None, :] <= t[:, None] - exclusion_s
+    database = (t[None, :] <= t[:, None] - exclusion_s) & ~np.eye(len(t), dtype=bool)
     revisit = (database & (d_place <= positive_m)).any(1)
     out: dict[str, float] = {"queries": float(revisit.sum())}
     masked = np.where(database, d_desc, np.inf)[revisit]

@@ -28,5 +28,7 @@ def street():
 @pytest.fixture(scope="session")
 def place_1024():
     """One submap of 20 objects of 1024 points (the reference network's input size)."""
-    seq = synthetic_sequence(4, np.array([[0.0, 0.0], [1.0, 0.0]]), num_objects=20, points_per_object=1024, radius_m=50.0)
+    seq = synthetic_sequence(
+        4, np.array([[0.0, 0.0], [1.0, 0.0]]), num_objects=20, points_per_object=1024, radius_m=50.0
+    )
     return seq.objects[0]

@@ -154,3 +154,12 @@ def test_similarity_head_scores_pairs():
     t = torch.einsum("ni,kij,nj->nk", a[:1], head.bilinear, b[:1])
     manual = head.fc(torch.relu(t + head.linear(torch.cat([a[:1], b[:1]], 1))))
     torch.testing.assert_close(logits[:1], manual.squeeze(-1), rtol=1e-4, atol=1e-5)
+
+
+def test_similarity_head_all_pairs_equals_pairwise_scores():
+    torch.manual_seed(1)
+    head = SimilarityHead(256, 128).double()
+    desc = torch.randn(6, 256, dtype=torch.float64)
+    i, j = torch.meshgrid(torch.arange(6), torch.arange(6), indexing="ij")
+    pairwise = head(desc[i.flatten()], desc[j.flatten()]).view(6, 6)
+    torch.testing.assert_close(head.all_pairs(desc), pairwise)

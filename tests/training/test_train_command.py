@@ -1,0 +1,49 @@
+"""``regrace-slam train`` refuses to validate on a training sequence (leave-one-sequence-out)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from apps.train import split_sequences
+from regrace_slam.errors import InputError
+
+
+def seq(tmp_path: Path, name: str) -> Path:
+    d = tmp_path / name / "sequences" / "00"
+    d.mkdir(parents=True)
+    return d
+
+
+def test_the_last_sequence_is_held_out_by_default(tmp_path):
+    a, b, c = seq(tmp_path, "a"), seq(tmp_path, "b"), seq(tmp_path, "c")
+    assert split_sequences([a, b, c], None) == ([a, b], c)
+    assert split_sequences([a, b], c) == ([a, b], c)
+
+
+def test_validation_on_a_training_sequence_is_refused(tmp_path):
+    a, b = seq(tmp_path, "a"), seq(tmp_path, "b")
+    with pytest.raises(InputError, match="leave-one-sequence-out"):
+        split_sequences([a, b], tmp_path / "a" / "sequences" / ".." / "sequences" / "00")
+    with pytest.raises(InputError, match="twice"):
+        split_sequences([a, a], b)
+    with pytest.raises(InputError, match="at least two"):
+        split_sequences([a], None)
+    with pytest.raises(InputError, match="does not exist"):
+        split_sequences([a], tmp_path / "nowhere")
+
+
+def test_command_line_error_is_one_line_and_exit_code_2(tmp_path):
+    a = seq(tmp_path, "a")
+    run = subprocess.run(
+        [sys.executable, "-m", "apps.cli", "train", str(a), "--val", str(a), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert run.returncode == 2
+    assert "leave-one-sequence-out" in run.stderr and str(a) in run.stderr.replace("\n", "")
+    assert not (tmp_path / "o").exists(), "nothing written"
