@@ -13,6 +13,11 @@ def register(app: typer.Typer) -> None:
     @app.command("config")
     def config_command(
         file: Path = typer.Argument(None, help="a YAML file to validate and show merged over the defaults"),
+        preset: str = typer.Option(
+            "reference", "--preset", help="reference (the method's parameters) or cpu (what 'run' uses)"
+        ),
     ) -> None:
         """Print the configuration tree as YAML (redirect it to a file to edit it)."""
-        typer.echo(dump_config(load_config(file)), nl=False)
+        from apps.run import preset_config
+
+        typer.echo(dump_config(load_config(file, base=preset_config(preset))), nl=False)

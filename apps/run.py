@@ -69,6 +69,18 @@ def metrics_table(metrics: dict) -> Table:
     return table
 
 
+def preset_config(preset: str):
+    """The configuration a preset starts from: ``cpu`` (sized for a few CPU cores) or ``reference``."""
+    from regrace_slam.config import Config
+    from regrace_slam.model.presets import cpu_config
+
+    if preset == "cpu":
+        return cpu_config(Config())
+    if preset == "reference":
+        return Config()
+    raise InputError(None, f"--preset must be cpu or reference, not {preset!r}")
+
+
 def run_slam(
     sequence_dir: Path,
     out: Path,
@@ -78,13 +90,14 @@ def run_slam(
     max_scans: int | None,
     resume: bool,
     write_map: bool = True,
+    preset: str = "cpu",
 ) -> dict:
     from regrace_slam.config import load_config
     from regrace_slam.io.folder import open_sequence
     from regrace_slam.outputs import write_outputs
     from regrace_slam.pipeline import SlamPipeline
 
-    cfg = load_config(config_file)
+    cfg = load_config(config_file, base=preset_config(preset))
     if labels is not None:
         cfg.input.labels = labels
     if weights is not None:
@@ -149,11 +162,12 @@ def register(app: typer.Typer) -> None:
         n: int = typer.Option(None, "-n", min=2, help="only the first N scans"),
         resume: bool = typer.Option(False, "--resume", help="continue from the cached odometry and submaps"),
         no_map: bool = typer.Option(False, "--no-map", help="skip writing map.ply"),
+        preset: str = typer.Option("cpu", "--preset", help="cpu (sized for a few cores) or reference"),
     ) -> None:
         """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs."""
         if labels is not None and labels not in ("gt", "predicted", "none", "auto"):
             raise InputError(None, f"--labels must be gt, predicted or none, not {labels!r}")
-        run_slam(sequence_dir, out, config, weights, labels, n, resume, write_map=not no_map)
+        run_slam(sequence_dir, out, config, weights, labels, n, resume, write_map=not no_map, preset=preset)
 
     @app.command("demo")
     def demo_command(

@@ -45,7 +45,7 @@ class SubmapConfig(Section):
     window_m: float = Field(20.0, gt=0, description="3D distance from the window's first scan that closes it")
     voxel_m: float = Field(0.1, gt=0)
     stride_m: float = Field(
-        5.0, ge=0, description="distance between the first scans of consecutive submaps; 0: one per scan"
+        10.0, ge=0, description="distance between the first scans of consecutive submaps; 0: one per scan"
     )
     max_scans: int = Field(400, ge=1, description="a window also closes after this many scans (a parked car)")
 
@@ -215,10 +215,20 @@ def config_from_dict(data: dict | None, source: str | Path | None = None) -> Con
         raise ConfigError(source, _format_validation(err)) from None
 
 
-def load_config(path: str | Path | None) -> Config:
-    """The configuration in ``path`` (YAML) over the defaults; the defaults when ``path`` is None."""
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = (
+            _merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+        )
+    return out
+
+
+def load_config(path: str | Path | None, base: Config | None = None) -> Config:
+    """The configuration in ``path`` (YAML) over ``base`` (the defaults when None); ``base`` alone
+    when ``path`` is None."""
     if path is None:
-        return Config()
+        return base if base is not None else Config()
     path = Path(path)
     if not path.is_file():
         raise ConfigError(path, "configuration file not found")
@@ -228,6 +238,8 @@ def load_config(path: str | Path | None) -> Config:
         raise ConfigError(path, f"not valid YAML ({err})") from None
     if data is not None and not isinstance(data, dict):
         raise ConfigError(path, "top level must be a mapping of sections")
+    if base is not None:
+        data = _merge(base.model_dump(mode="json"), data or {})
     return config_from_dict(data, path)
 
 

@@ -141,6 +141,21 @@ class SlamPipeline:
         return extract_objects_labelfree(submap.points, self.cfg.objects, submap_id=submap.id)
 
     def run(self, sequence, max_scans: int | None = None) -> SlamResult:
+        """Run SLAM over the first ``max_scans`` scans (all by default) of a sequence or folder."""
+        import torch
+        from threadpoolctl import threadpool_limits
+
+        # The two stage threads are the parallelism: thread pools inside numpy and torch would only
+        # fight them for the cores (torch's own pool on a busy 2-core machine runs many times slower).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with threadpool_limits(limits=1):
+                return self._run(sequence, max_scans)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _run(self, sequence, max_scans: int | None) -> SlamResult:
         from regrace_slam.io.folder import open_sequence
 
         if isinstance(sequence, (str, Path)):

@@ -8,6 +8,9 @@ from regrace_slam.config import Config
 CPU_POINTS_PER_OBJECT = 256
 CPU_STAGE_POINTS = [256, 128]
 CPU_BATCH_PAIRS = 8
+# Points the extractor keeps per object on CPU: the network takes its own subset; registration
+# refines loops on these, so they stay denser than the network's.
+CPU_OBJECT_POINTS = 256
 
 
 def cpu_config(cfg: Config) -> Config:
@@ -18,4 +21,5 @@ def cpu_config(cfg: Config) -> Config:
         update={"points_per_object": CPU_POINTS_PER_OBJECT, "stage_points": list(CPU_STAGE_POINTS)}
     )
     training = cfg.training.model_copy(update={"batch_pairs": CPU_BATCH_PAIRS})
-    return cfg.model_copy(update={"model": model, "training": training})
+    objects = cfg.objects.model_copy(update={"points_per_object": CPU_OBJECT_POINTS})
+    return cfg.model_copy(update={"model": model, "training": training, "objects": objects})
