@@ -45,9 +45,21 @@ def git_revision() -> str | None:
         return None
 
 
+def frame_ranges(seq_dir: Path) -> str:
+    """The frames present in SEQ/velodyne as ranges, e.g. "0-150,690-860"."""
+    ids = sorted(int(f.stem) for f in (seq_dir / "velodyne").glob("*.bin") if f.stem.isdigit())
+    ranges: list[str] = []
+    for i in ids:
+        if ranges and int(ranges[-1].split("-")[-1]) == i - 1:
+            ranges[-1] = f"{ranges[-1].split('-')[0]}-{i}"
+        else:
+            ranges.append(str(i))
+    return ",".join(ranges)
+
+
 def sequence_info(seq_dir: Path) -> dict:
     """Where a sequence came from: its path and, for a simulated one, the simulator's seed and route."""
-    info: dict = {"path": str(seq_dir.resolve())}
+    info: dict = {"path": str(seq_dir.resolve()), "frames": frame_ranges(seq_dir)}
     world = seq_dir / "world.json"
     if world.is_file():
         try:
@@ -105,6 +117,7 @@ def register(app: typer.Typer) -> None:
         from regrace_slam.training.trainer import Trainer
 
         command = " ".join(shlex.quote(a) for a in ["regrace-slam", *sys.argv[1:]])
+        revision = git_revision()  # the code that trains, not whatever is checked out at the end
         train_dirs, val_dir = split_sequences(list(sequences), val)
         cfg = load_config(config)
         if cpu_config:
@@ -177,7 +190,7 @@ def register(app: typer.Typer) -> None:
         final = trainer.history[-1]["validation"] if trainer.history else None
         metadata = {
             "command": command,
-            "git_revision": git_revision(),
+            "git_revision": revision,
             "train_sequences": [sequence_info(s) for s in train_dirs],
             "validation_sequence": sequence_info(val_dir),
             "train_submaps": len(train_set),

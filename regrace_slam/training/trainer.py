@@ -208,6 +208,7 @@ class Trainer:
                 sums[key] += step[key]
             if on_batch:
                 on_batch(b, len(batches), step["loss"])
+        lr = self._optimizer.param_groups[0]["lr"]  # the rate this epoch trained at
         if self._scheduler is not None:
             self._scheduler.step()
         train_seconds = time.perf_counter() - start
@@ -219,7 +220,7 @@ class Trainer:
             "stage": self._stage,
             "batches": len(batches),
             **{k: v / len(batches) for k, v in sums.items()},
-            "lr": self._optimizer.param_groups[0]["lr"],
+            "lr": lr,
             "train_seconds": train_seconds,
             "validation": val,
         }

@@ -47,3 +47,13 @@ def test_command_line_error_is_one_line_and_exit_code_2(tmp_path):
     assert run.returncode == 2
     assert "leave-one-sequence-out" in run.stderr and str(a) in run.stderr.replace("\n", "")
     assert not (tmp_path / "o").exists(), "nothing written"
+
+
+def test_frame_ranges_name_the_frames_used(tmp_path):
+    from apps.train import frame_ranges
+
+    d = seq(tmp_path, "f")
+    (d / "velodyne").mkdir()
+    for i in [0, 1, 2, 7, 9, 10]:
+        (d / "velodyne" / f"{i:06d}.bin").write_bytes(b"")
+    assert frame_ranges(d) == "0-2,7,9-10"

@@ -75,7 +75,7 @@ def test_learning_rate_drops_at_half_and_three_quarters(places, tmp_path):
     trainer = Trainer(tiny_config(epochs=4, max_batches_per_epoch=1), train, None, tmp_path)
     trainer.fit()
     lrs = [h["lr"] for h in trainer.history]
-    np.testing.assert_allclose(lrs, [1e-3, 1e-4, 1e-5, 1e-5])
+    np.testing.assert_allclose(lrs, [1e-3, 1e-3, 1e-4, 1e-5])
 
 
 def test_refinement_freezes_the_local_encoder(places, tmp_path):
