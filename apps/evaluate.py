@@ -44,15 +44,24 @@ def _write_json(path: Path, data: dict) -> None:
     atomic_write_text(path, json.dumps(_json_ready(data), indent=2) + "\n")
 
 
-def _prepare(sequence_dir: Path, config_file: Path | None, weights: Path | None, stride_m: float, progress):
-    """Configuration, and the sequence's submaps with objects and descriptors."""
+def _prepare(
+    sequence_dir: Path,
+    config_file: Path | None,
+    weights: Path | None,
+    stride_m: float,
+    progress,
+    preset="cpu",
+):
+    """Configuration (the ``cpu`` preset under the file's values, as ``run`` uses), and the sequence's
+    submaps with objects and descriptors."""
+    from apps.run import preset_config
     from regrace_slam.config import load_config
     from regrace_slam.evaluation.loop_closure import build_evaluation_submaps
     from regrace_slam.io.kitti import KittiSequence
     from regrace_slam.model.describe import Describer
     from regrace_slam.model.weights import load_model
 
-    cfg = load_config(config_file)
+    cfg = load_config(config_file, base=preset_config(preset))
     if weights is not None:
         if not weights.is_file():
             raise InputError(weights, "weights file not found")
@@ -66,9 +75,12 @@ def _prepare(sequence_dir: Path, config_file: Path | None, weights: Path | None,
         )
     describer = Describer(load_model(cfg.model))
     task = progress.add_task("submaps", total=len(sequence))
-    subs = build_evaluation_submaps(
-        sequence, cfg, describer, stride_m, progress=lambda n: progress.advance(task, n)
-    )
+    from regrace_slam.runtime import limited_threads
+
+    with limited_threads(1):
+        subs = build_evaluation_submaps(
+            sequence, cfg, describer, stride_m, progress=lambda n: progress.advance(task, n)
+        )
     return cfg, sequence, subs
 
 

@@ -28,6 +28,7 @@ from regrace_slam.model.weights import load_model
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.odometry import KissOdometry, OdometryCache, odometry_fingerprint
 from regrace_slam.registration import register_objects
+from regrace_slam.runtime import limited_threads
 from regrace_slam.submap_cache import SubmapCache, submap_fingerprint
 from regrace_slam.submaps import PendingSubmap, SubmapBuilder
 
@@ -142,18 +143,8 @@ class SlamPipeline:
 
     def run(self, sequence, max_scans: int | None = None) -> SlamResult:
         """Run SLAM over the first ``max_scans`` scans (all by default) of a sequence or folder."""
-        import torch
-        from threadpoolctl import threadpool_limits
-
-        # The two stage threads are the parallelism: thread pools inside numpy and torch would only
-        # fight them for the cores (torch's own pool on a busy 2-core machine runs many times slower).
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with threadpool_limits(limits=1):
-                return self._run(sequence, max_scans)
-        finally:
-            torch.set_num_threads(threads)
+        with limited_threads(1):
+            return self._run(sequence, max_scans)
 
     def _run(self, sequence, max_scans: int | None) -> SlamResult:
         from regrace_slam.io.folder import open_sequence
