@@ -49,12 +49,22 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True)
         start = time.perf_counter()
         with Progress(
-            TextColumn("[bold]simulate[/]"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-            TimeRemainingColumn(), console=console, transient=False,
+            TextColumn("[bold]simulate[/]"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            transient=False,
         ) as bar:
             task = bar.add_task("scans", total=None)
             result = simulate(
-                out, cfg, route=route, trajectory_file=trajectory, calib_file=calib, max_scans=scans,
+                out,
+                cfg,
+                route=route,
+                trajectory_file=trajectory,
+                calib_file=calib,
+                max_scans=scans,
                 progress=lambda done, total: bar.update(task, completed=done, total=total),
             )
         elapsed = time.perf_counter() - start

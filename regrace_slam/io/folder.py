@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.errors import InputError
-from regrace_slam.io.kitti import Frame, InputWarning, KittiSequence
+from regrace_slam.io.kitti import Frame, InputWarning, KittiSequence, ScanSequence
 
 SCAN_PERIOD_S = 0.1  # timestamps of a folder without times.txt: a 10 Hz sensor
 
 
-class FolderSequence:
+class FolderSequence(ScanSequence):
     """Scans in a plain folder, in natural file-name order; timestamps assume a 10 Hz sensor."""
 
     calib = None
@@ -41,16 +41,6 @@ class FolderSequence:
         self.name = self.root.name
         self.frame_ids = np.arange(len(self.scan_files), dtype=np.int64)
         self.times = self.frame_ids * SCAN_PERIOD_S
-
-    def __len__(self) -> int:
-        return len(self.scan_files)
-
-    def __getitem__(self, index: int) -> Frame:
-        return self.frame(index)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self.frame(i)
 
     def frame(self, index: int) -> Frame:
         path = self.scan_files[index]

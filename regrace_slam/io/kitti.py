@@ -109,7 +109,26 @@ def camera_poses_from_velo(poses_velo: np.ndarray, tr: np.ndarray) -> np.ndarray
     return tr[None] @ poses_velo @ np.linalg.inv(tr)[None]
 
 
-class KittiSequence:
+class ScanSequence:
+    """What every reader offers: ``len``, indexing and iteration over ``frame(i)``, one scan at a time."""
+
+    scan_files: list[Path]
+
+    def frame(self, index: int) -> Frame:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    def __getitem__(self, index: int) -> Frame:
+        return self.frame(index)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self.frame(i)
+
+
+class KittiSequence(ScanSequence):
     """One KITTI-layout sequence folder, read lazily.
 
     ``labels``: ``auto`` (ground-truth labels when the folder has them), ``gt``, ``predicted``
@@ -196,16 +215,6 @@ class KittiSequence:
     @property
     def has_labels(self) -> bool:
         return self.label_dir is not None
-
-    def __len__(self) -> int:
-        return len(self.scan_files)
-
-    def __getitem__(self, index: int) -> Frame:
-        return self.frame(index)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self.frame(i)
 
     def frame(self, index: int) -> Frame:
         """Scan ``index`` with its labels (and probabilities), non-finite points dropped."""
