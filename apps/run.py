@@ -9,6 +9,7 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
@@ -30,6 +31,9 @@ def metrics_table(metrics: dict) -> Table:
     table.add_column("odometry", justify="right")
     table.add_column("SLAM", justify="right")
 
+    def row(label: str, *cells: str) -> None:
+        table.add_row(escape(label), *cells)  # labels hold [units], which rich would take as markup
+
     def fmt(v, spec=".3f"):
         return "n/a" if v is None else format(v, spec)
 
@@ -38,26 +42,24 @@ def metrics_table(metrics: dict) -> Table:
         ("kitti_t_err_pct", "KITTI t_err [%]"),
         ("kitti_r_err_deg_100m", "KITTI r_err [deg/100 m]"),
     ):
-        table.add_row(label, fmt(metrics["odometry"][key]), fmt(metrics["slam"][key]))
+        row(label, fmt(metrics["odometry"][key]), fmt(metrics["slam"][key]))
     loops = metrics["loops"]
-    table.add_row(
+    row(
         "loops accepted / true / false / removed",
         "",
         f"{loops['accepted']} / {fmt(loops['true'], 'd')} / {fmt(loops['false'], 'd')} / {loops['removed']}",
     )
     t = metrics["timing_ms"]
     scans_per_s = metrics["scans"] / max(metrics["wall_s"], 1e-9)
-    table.add_row("wall time [s] (scans/s)", "", f"{metrics['wall_s']:.1f} ({scans_per_s:.1f})")
-    table.add_row(
-        "odometry / submap [ms per scan]", "", f"{t['odometry_per_scan']:.1f} / {t['submap_per_scan']:.1f}"
-    )
-    table.add_row(
+    row("wall time [s] (scans/s)", "", f"{metrics['wall_s']:.1f} ({scans_per_s:.1f})")
+    row("odometry / submap [ms per scan]", "", f"{t['odometry_per_scan']:.1f} / {t['submap_per_scan']:.1f}")
+    row(
         "descriptor / re-rank / back-end [ms per submap]",
         "",
         f"{t['descriptor_per_submap']:.1f} / {t['rerank_per_submap']:.1f} / {t['backend_per_submap']:.1f}",
     )
-    table.add_row("registration [ms per loop]", "", f"{t['registration_per_loop']:.1f}")
-    table.add_row("peak RSS [MB]", "", f"{metrics['peak_rss_mb']:.0f}")
+    row("registration [ms per loop]", "", f"{t['registration_per_loop']:.1f}")
+    row("peak RSS [MB]", "", f"{metrics['peak_rss_mb']:.0f}")
     return table
 
 
