@@ -65,21 +65,13 @@ def test_rpe_matches_evo(orb_and_gt):
         assert value == pytest.approx(evo_rpe.get_statistic(metrics.StatisticsType.rmse), rel=1e-3)
 
 
-def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
-    """evo's RPE over path-length pairs from the reference, per segment length, divided by the
-    length and averaged over segments starting every 10th frame, is the KITTI t_err. evo ends a
-    segment at the frame nearest to L metres, the devkit at the first frame beyond: on the segments
-    where both pick the same end frame the errors are identical; the two means stay within 0.5 %."""
+def _evo_kitti_segments(est, gt):
+    """(start, end, L, error / L) of evo's RPE over path-length pairs from the reference (10 % tolerance)
+    for L = 100..800 m, on the segments starting every 10th frame, as KITTI's metric takes them."""
     from evo.core import filters, metrics
 
-    est, gt = orb_and_gt
     traj_est, traj_ref = _evo_paths(est, gt)
-    seg = kitti_segments(est, gt)
-    ours = {
-        (int(f), int(last), float(L)): t
-        for f, last, L, t in zip(seg.first, seg.last, seg.length_m, seg.t_err, strict=True)
-    }
-    evo_ratios, matched = [], 0
+    out = []
     for L in (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0):
         evo_rpe = metrics.RPE(
             metrics.PoseRelation.translation_part,
@@ -91,16 +83,28 @@ def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
         )
         evo_rpe.process_data((traj_ref, traj_est))
         pairs = filters.filter_pairs_by_path(traj_ref.poses_se3, L, 0.1 * L, all_pairs=True)
-        for (i, j), err in zip(pairs, evo_rpe.error):
-            if i % 10:
-                continue
-            evo_ratios.append(err / L)
-            if (i, j, L) in ours:
-                matched += 1
-                assert ours[(i, j, L)] == pytest.approx(err / L, rel=1e-9)
-    assert matched > 0.4 * len(seg.t_err)
+        out += [(i, j, L, err / L) for (i, j), err in zip(pairs, evo_rpe.error, strict=True) if i % 10 == 0]
+    return out
+
+
+def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
+    """evo's RPE over path-length pairs from the reference, per segment length, divided by the
+    length and averaged over segments starting every 10th frame, is the KITTI t_err. evo ends a
+    segment at the frame nearest to L metres, the devkit at the first frame beyond: on the segments
+    where both pick the same end frame the errors are identical; the two means stay within 0.5 %."""
+    est, gt = orb_and_gt
+    seg = kitti_segments(est, gt)
+    ours = {
+        (int(f), int(last), float(L)): t
+        for f, last, L, t in zip(seg.first, seg.last, seg.length_m, seg.t_err, strict=True)
+    }
+    evo = _evo_kitti_segments(est, gt)
+    matched = [(key, ratio) for *key, ratio in evo if tuple(key) in ours]
+    assert len(matched) > 0.4 * len(seg.t_err)
+    for key, ratio in matched:
+        assert ours[tuple(key)] == pytest.approx(ratio, rel=1e-9)
     t_pct, r_deg = kitti_errors(est, gt)
-    assert t_pct == pytest.approx(100.0 * np.mean(evo_ratios), rel=5e-3)
+    assert t_pct == pytest.approx(100.0 * np.mean([r for *_, r in evo]), rel=5e-3)
     # The published devkit figure of ORB-SLAM2 stereo on 00 is 0.70 % and 0.25 deg/100 m.
     assert t_pct == pytest.approx(0.70, abs=0.01)
     assert r_deg == pytest.approx(0.25, abs=0.01)
@@ -110,25 +114,9 @@ def test_kitti_translation_error_with_evo_segment_ends_matches_evo(orb_and_gt):
     """Ending segments where evo does (the frame nearest to L metres), the KITTI t_err is evo's RPE
     over path-length pairs from the reference, divided by L, averaged over segments starting every
     10th frame."""
-    from evo.core import filters, metrics
-
     est, gt = orb_and_gt
-    traj_est, traj_ref = _evo_paths(est, gt)
-    ratios = []
-    for L in (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0):
-        evo_rpe = metrics.RPE(
-            metrics.PoseRelation.translation_part,
-            delta=L,
-            delta_unit=metrics.Unit.meters,
-            rel_delta_tol=0.1,
-            all_pairs=True,
-            pairs_from_reference=True,
-        )
-        evo_rpe.process_data((traj_ref, traj_est))
-        pairs = filters.filter_pairs_by_path(traj_ref.poses_se3, L, 0.1 * L, all_pairs=True)
-        ratios += [err / L for (i, _), err in zip(pairs, evo_rpe.error, strict=True) if i % 10 == 0]
     t_pct, _ = kitti_errors(est, gt, segment_end="nearest")
-    assert t_pct == pytest.approx(100.0 * np.mean(ratios), rel=1e-3)
+    assert t_pct == pytest.approx(100.0 * np.mean([r for *_, r in _evo_kitti_segments(est, gt)]), rel=1e-3)
 
 
 def test_kitti_errors_use_the_camera_frame_when_calibrated(orb_and_gt):
