@@ -13,7 +13,8 @@ import numpy as np  # noqa: E402
 from regrace_slam.io.atomic import atomic_path  # noqa: E402
 
 
-def _save(fig, path: str | Path) -> None:
+def save_figure(fig, path: str | Path) -> None:
+    """Write a figure atomically (format from the suffix, PNG by default) and close it."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=130, bbox_inches="tight", format=Path(path).suffix.lstrip(".") or "png")
     plt.close(fig)
@@ -49,7 +50,7 @@ def plot_trajectories(
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
     ax.set_title(title)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_errors(
@@ -68,4 +69,4 @@ def plot_errors(
     ax.grid(alpha=0.3)
     ax.legend()
     ax.set_title(title)
-    _save(fig, path)
+    save_figure(fig, path)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from regrace_slam.io.atomic import atomic_path
+from regrace_slam.plots import save_figure
 
 
 @dataclass
@@ -117,6 +117,4 @@ def plot_success_vs_distance(
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
