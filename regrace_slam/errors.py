@@ -12,3 +12,6 @@ class InputError(ValueError):
         self.path = None if path is None else Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
+
+    def __reduce__(self):  # survives pickling (the front-end process sends its errors to the parent)
+        return (type(self), (self.path, self.problem))

@@ -1,16 +1,14 @@
 """The SLAM job: a sequence streams through odometry, submaps, objects, descriptors, loop detection,
 registration and the iSAM2 pose graph; optimized poses are written back to the submaps and every scan.
 
-Two threads share the work (both cores): one reads scans, runs KISS-ICP and buffers submap windows;
-the other fuses closed windows and runs the loop stages and the back-end. Results do not depend on
-the threads' timing: submaps are consumed strictly in order.
+Two processes share the work (both cores): the front-end (``frontend``) reads scans, runs KISS-ICP
+and buffers submap windows; this one fuses closed windows and runs the loop stages and the back-end.
+Results do not depend on timing: submaps are consumed strictly in order.
 """
 
 from __future__ import annotations
 
-import queue
 import shutil
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,17 +18,18 @@ import numpy as np
 
 from regrace_slam.backend import PoseGraph, interpolate_scan_poses
 from regrace_slam.config import Config
+from regrace_slam.frontend import Frontend
 from regrace_slam.geometry import rotation_angle_deg
 from regrace_slam.loops.detector import LoopDetector
 from regrace_slam.model.describe import Describer
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.model.weights import load_model
 from regrace_slam.objects.types import SubmapObjects
-from regrace_slam.odometry import KissOdometry, OdometryCache, odometry_fingerprint
+from regrace_slam.odometry import OdometryCache, odometry_fingerprint
 from regrace_slam.registration import register_objects
 from regrace_slam.runtime import limited_threads
 from regrace_slam.submap_cache import SubmapCache, submap_fingerprint
-from regrace_slam.submaps import PendingSubmap, SubmapBuilder
+from regrace_slam.submaps import PendingSubmap
 
 TRUE_LOOP_M = 2.0
 TRUE_LOOP_DEG = 5.0
@@ -173,53 +172,13 @@ class SlamPipeline:
             )
         cached_poses = odo_cache.load()[:n] if odo_cache is not None else np.zeros((0, 4, 4))
 
-        # Producer: scans -> odometry -> submap windows.
-        pending_q: queue.Queue = queue.Queue(maxsize=4)
-        odom = KissOdometry(self.cfg.odometry)
-        builder = SubmapBuilder(self.cfg.submaps)
-        producer_error: list[BaseException] = []
-        scans_done = [0]
-
-        def produce() -> None:
-            try:
-                for i in range(n):
-                    frame = sequence.frame(i)
-                    t0 = time.perf_counter()
-                    if i < cached_poses.shape[0]:
-                        odom.replay(frame, cached_poses[i])
-                        pose = cached_poses[i]
-                    else:
-                        pose = odom.register(frame)
-                        if odo_cache is not None and (i + 1) % 100 == 0:
-                            odo_cache.save(odom.poses)
-                    t1 = time.perf_counter()
-                    closed = builder.add_pending(frame, pose)
-                    timer.add("odometry", t1 - t0)
-                    timer.add("submap", time.perf_counter() - t1)
-                    for p in closed:
-                        pending_q.put(p)
-                    scans_done[0] = i + 1
-                if odo_cache is not None:
-                    odo_cache.save(odom.poses)
-                for p in builder.finish_pending():
-                    pending_q.put(p)
-            except BaseException as err:  # handed to the consumer, which re-raises it
-                producer_error.append(err)
-            finally:
-                pending_q.put(None)
-
-        thread = threading.Thread(target=produce, name="odometry", daemon=True)
-        thread.start()
-
         gt = sequence.gt_poses[:n] if sequence.gt_poses is not None else None
         state = _LoopState(PoseGraph(self.cfg.backend), LoopDetector(self.cfg.loops), gt, timer)
         graph, loops = state.graph, state.loops
         submaps: list[SubmapRecord] = []
-        try:
-            while True:
-                pending: PendingSubmap | None = pending_q.get()
-                if pending is None:
-                    break
+        cache_spec = (odo_cache.path.parent, odo_cache.fingerprint) if odo_cache is not None else None
+        with Frontend(self.cfg, sequence, n, cached_poses, cache_spec) as frontend:
+            for pending in frontend.submaps():
                 objects, descriptor = self._describe(pending, labelled, submap_cache, timer)
                 self._close_loops(pending, objects, descriptor, state)
                 submaps.append(
@@ -230,22 +189,21 @@ class SlamPipeline:
                 if self.progress:
                     self.progress(
                         {
-                            "scans": scans_done[0],
+                            "scans": frontend.scans_done,
                             "submaps": len(submaps),
                             "loops": sum(lp.accepted for lp in loops),
                         }
                     )
-        finally:
-            thread.join()
-        if producer_error:
-            raise producer_error[0]
+            front = frontend.result
+        for key, seconds in front.seconds.items():
+            timer.add(key, seconds)
 
         t0 = time.perf_counter()
         removed = self._mark_removed(loops, state.removed)
         estimate = graph.estimate()
         timer.add("backend", time.perf_counter() - t0)
 
-        odometry = np.asarray(odom.poses)
+        odometry = front.poses
         if submaps:
             anchors = np.array([s.anchor_scan for s in submaps])
             submap_odom = np.stack([s.odometry_pose for s in submaps])

@@ -42,6 +42,9 @@ class FolderSequence(ScanSequence):
         self.frame_ids = np.arange(len(self.scan_files), dtype=np.int64)
         self.times = self.frame_ids * SCAN_PERIOD_S
 
+    def __reduce__(self):  # kiss-icp's reader does not pickle: rebuild it in the receiving process
+        return (type(self), (self.root,))
+
     def frame(self, index: int) -> Frame:
         path = self.scan_files[index]
         if path.suffix == ".bin" and path.stat().st_size % 16 != 0:

@@ -1,0 +1,138 @@
+"""The SLAM front-end: scans -> KISS-ICP odometry -> submap windows, in a process of its own.
+
+KISS-ICP's Python bindings hold the GIL while they register a scan, so a thread running odometry
+stalls every other Python thread (measured here: a second thread got a quarter of a core while ICP
+ran). A separate process gives the loop stages the other core for real. The front-end sends each
+closed window (its scans pre-aggregated into voxels) over a bounded queue, in order; the back-end
+process consumes them one by one, so results do not depend on timing.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import sys
+import time
+import traceback
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from regrace_slam.config import Config
+from regrace_slam.submaps import PendingSubmap, SubmapBuilder
+
+QUEUE_SUBMAPS = 4  # closed windows in flight: bounds the memory the two processes share
+
+
+@dataclass
+class FrontendResult:
+    """What the front-end hands over once every scan is through."""
+
+    poses: np.ndarray  # (N, 4, 4) T_world_scan from KISS-ICP
+    seconds: dict[str, float]  # "odometry" (reading + ICP) and "submap" (voxel pre-aggregation)
+
+
+class FrontendError(RuntimeError):
+    """The front-end process died without reporting an error (killed, out of memory)."""
+
+
+def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_q, scans_done) -> None:
+    """Body of the front-end process: every message goes through ``out_q`` in order."""
+    from threadpoolctl import threadpool_limits
+
+    from regrace_slam.odometry import KissOdometry, OdometryCache
+
+    try:
+        with threadpool_limits(limits=1):
+            odo_cache = OdometryCache(*cache_spec) if cache_spec is not None else None
+            odom = KissOdometry(cfg.odometry)
+            builder = SubmapBuilder(cfg.submaps)
+            seconds = {"odometry": 0.0, "submap": 0.0}
+            for i in range(n):
+                t0 = time.perf_counter()
+                frame = sequence.frame(i)
+                if i < cached_poses.shape[0]:
+                    odom.replay(frame, cached_poses[i])
+                    pose = cached_poses[i]
+                else:
+                    pose = odom.register(frame)
+                    if odo_cache is not None and (i + 1) % 100 == 0:
+                        odo_cache.save(odom.poses)
+                t1 = time.perf_counter()
+                closed = builder.add_pending(frame, pose)
+                seconds["odometry"] += t1 - t0
+                seconds["submap"] += time.perf_counter() - t1
+                for pending in closed:
+                    out_q.put(("submap", pending))
+                scans_done.value = i + 1
+            if odo_cache is not None:
+                odo_cache.save(odom.poses)
+            for pending in builder.finish_pending():
+                out_q.put(("submap", pending))
+            out_q.put(("done", FrontendResult(np.asarray(odom.poses), seconds)))
+    except KeyboardInterrupt:
+        pass  # the parent sees the interrupt too and stops the run
+    except BaseException as err:  # handed to the parent, which re-raises it
+        try:
+            out_q.put(("error", err))
+        except Exception:  # an exception that does not pickle: send its text instead
+            out_q.put(("error", RuntimeError("".join(traceback.format_exception(err)))))
+
+
+def _start_method() -> str:
+    """fork on Linux: the child needs nothing re-imported, and a user's script without a
+    ``__main__`` guard still works (spawn would run it again in the child). KISS-ICP's TBB pool and
+    torch survive the fork (the child uses only the former). Elsewhere fork is unsafe: spawn."""
+    return "fork" if sys.platform.startswith("linux") else "spawn"
+
+
+class Frontend:
+    """Runs the front-end process; iterate to get the closed windows, then read ``result``.
+
+    ``cache_spec`` is (folder, fingerprint) of the odometry cache, or None; ``cached_poses`` are the
+    poses a resumed run replays instead of registering."""
+
+    def __init__(self, cfg: Config, sequence, n: int, cached_poses: np.ndarray, cache_spec=None):
+        ctx = mp.get_context(_start_method())
+        self._queue = ctx.Queue(maxsize=QUEUE_SUBMAPS)
+        self._scans_done = ctx.Value("q", 0)
+        self._process = ctx.Process(
+            target=_frontend_main,
+            args=(cfg, sequence, n, cached_poses, cache_spec, self._queue, self._scans_done),
+            name="regrace-frontend",
+            daemon=True,
+        )
+        self.result: FrontendResult | None = None
+
+    @property
+    def scans_done(self) -> int:
+        return int(self._scans_done.value)
+
+    def __enter__(self) -> Frontend:
+        self._process.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process.join()
+
+    def submaps(self) -> Iterator[PendingSubmap]:
+        """The closed windows in order; raises the front-end's error if it failed."""
+        while True:
+            try:
+                kind, payload = self._queue.get(timeout=1.0)
+            except queue.Empty:
+                if not self._process.is_alive():
+                    raise FrontendError(
+                        f"the odometry process exited (code {self._process.exitcode}) before finishing"
+                    ) from None
+                continue
+            if kind == "submap":
+                yield payload
+            elif kind == "done":
+                self.result = payload
+                return
+            else:
+                raise payload
