@@ -3,8 +3,9 @@
 KISS-ICP's Python bindings hold the GIL while they register a scan, so a thread running odometry
 stalls every other Python thread (measured here: a second thread got a quarter of a core while ICP
 ran). A separate process gives the loop stages the other core for real. The front-end sends each
-closed window (its scans pre-aggregated into voxels) over a bounded queue, in order; the back-end
-process consumes them one by one, so results do not depend on timing.
+scan once, pre-aggregated into voxels, with the windows it closed, over a bounded queue; the
+back-end process assembles the windows and consumes them in order, so results do not depend on
+timing.
 """
 
 from __future__ import annotations
@@ -20,9 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from regrace_slam.config import Config
-from regrace_slam.submaps import PendingSubmap, SubmapBuilder
+from regrace_slam.submaps import PendingSubmap, ScanStore, WindowTracker, buffer_scan
 
-QUEUE_SUBMAPS = 4  # closed windows in flight: bounds the memory the two processes share
+QUEUE_SCANS = 64  # scans in flight (about 1.5 MB each): lets odometry run two windows ahead
 
 
 @dataclass
@@ -47,7 +48,7 @@ def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_
         with threadpool_limits(limits=1):
             odo_cache = OdometryCache(*cache_spec) if cache_spec is not None else None
             odom = KissOdometry(cfg.odometry)
-            builder = SubmapBuilder(cfg.submaps)
+            tracker = WindowTracker(cfg.submaps)
             seconds = {"odometry": 0.0, "submap": 0.0}
             for i in range(n):
                 t0 = time.perf_counter()
@@ -60,16 +61,15 @@ def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_
                     if odo_cache is not None and (i + 1) % 100 == 0:
                         odo_cache.save(odom.poses)
                 t1 = time.perf_counter()
-                closed = builder.add_pending(frame, pose)
+                scan = buffer_scan(frame, pose, cfg.submaps.voxel_m)
+                closed, keep_from = tracker.step(i, pose[:3, 3])
                 seconds["odometry"] += t1 - t0
                 seconds["submap"] += time.perf_counter() - t1
-                for pending in closed:
-                    out_q.put(("submap", pending))
+                out_q.put(("scan", (i, scan, closed, keep_from)))
                 scans_done.value = i + 1
             if odo_cache is not None:
                 odo_cache.save(odom.poses)
-            for pending in builder.finish_pending():
-                out_q.put(("submap", pending))
+            out_q.put(("scan", (-1, None, tracker.finish(), None)))
             out_q.put(("done", FrontendResult(np.asarray(odom.poses), seconds)))
     except KeyboardInterrupt:
         pass  # the parent sees the interrupt too and stops the run
@@ -95,7 +95,8 @@ class Frontend:
 
     def __init__(self, cfg: Config, sequence, n: int, cached_poses: np.ndarray, cache_spec=None):
         ctx = mp.get_context(_start_method())
-        self._queue = ctx.Queue(maxsize=QUEUE_SUBMAPS)
+        self._queue = ctx.Queue(maxsize=QUEUE_SCANS)
+        self._store = ScanStore(cfg.submaps.voxel_m)
         self._scans_done = ctx.Value("q", 0)
         self._process = ctx.Process(
             target=_frontend_main,
@@ -129,8 +130,8 @@ class Frontend:
                         f"the odometry process exited (code {self._process.exitcode}) before finishing"
                     ) from None
                 continue
-            if kind == "submap":
-                yield payload
+            if kind == "scan":
+                yield from self._store.receive(*payload)
             elif kind == "done":
                 self.result = payload
                 return

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from regrace_slam.config import SubmapConfig
-from regrace_slam.geometry import transform_points
 from regrace_slam.io.kitti import Frame
 from regrace_slam.semantics import NUM_CLASSES, index_to_raw, raw_to_index
 
@@ -34,66 +33,121 @@ class Submap:
         return self.pose[:3, 3]
 
 
-def voxel_means(
-    points: np.ndarray, weights: np.ndarray, voxel: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Aggregate weighted points into ``voxel``-sized cells with one sort.
-
-    Returns the weighted mean position (V, 3), the total weight (V,) and, for every input point, the
-    index of its voxel (N,)."""
-    keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    if keys.max() >= 1 << 21:
-        raise ValueError("submap spans more than 2^21 voxels along an axis")
-    packed = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
-    order = np.argsort(packed)
-    sorted_keys = packed[order]
-    new_voxel = np.empty(len(packed), dtype=bool)
-    new_voxel[0] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new_voxel[1:])
-    starts = np.flatnonzero(new_voxel)
-    inverse = np.empty(len(packed), dtype=np.int64)
-    inverse[order] = np.cumsum(new_voxel) - 1
-    n_vox = starts.shape[0]
-    w = np.asarray(weights, dtype=np.float64)
-    counts = np.bincount(inverse, w, n_vox)
-    centres = np.stack([np.bincount(inverse, points[:, j] * w, n_vox) for j in range(3)], axis=1)
-    return centres / counts[:, None], counts, inverse
+KEY_BITS = 18  # per axis: a submap may span 2^18 voxels (26 km at 0.1 m)
+CLASS_BITS = 5
+assert NUM_CLASSES <= 1 << CLASS_BITS
 
 
 @dataclass
-class ClassVotes:
-    """Sparse class evidence: ``weight`` of class ``cls`` (learning index) in row ``row``."""
+class ClassCells:
+    """Points aggregated per (voxel, class), sorted by voxel then class: the weighted mean position
+    and the total weight (points, or summed probability) of each group.
 
-    row: np.ndarray  # (E,) int64
-    cls: np.ndarray  # (E,) int64
-    weight: np.ndarray  # (E,) float32
+    A scan is aggregated this way once; fusing a window aggregates the groups of its scans again in
+    the anchor frame, so a submap voxel's position and class probabilities are means over the points
+    that fell in it (to within the pre-aggregation). One sort per aggregation yields both.
+    Coordinates are stored axis by axis: every pass over them is then a contiguous one."""
 
-    @staticmethod
-    def from_frame(frame: Frame) -> ClassVotes:
-        n = len(frame.points)
-        if frame.probabilities is not None:
-            row, cls = np.nonzero(frame.probabilities > 0)
-            return ClassVotes(row, cls, frame.probabilities[row, cls].astype(np.float32))
-        raw = frame.semantic if frame.semantic is not None else np.zeros(n, np.uint16)
-        return ClassVotes(np.arange(n), raw_to_index(raw), np.ones(n, np.float32))
+    xyz: np.ndarray  # (3, G) float32 mean position of each group
+    classes: np.ndarray  # (G,) uint8, learning index
+    weights: np.ndarray  # (G,) float32
+    voxel_of: np.ndarray  # (G,) int64, the voxel (0..V-1) each group belongs to
 
-    def pooled(self, inverse: np.ndarray, n_rows: int) -> ClassVotes:
-        """Votes summed per (new row, class), rows mapped through ``inverse``."""
-        flat = np.bincount(inverse[self.row] * NUM_CLASSES + self.cls, self.weight, n_rows * NUM_CLASSES)
-        nz = np.flatnonzero(flat)
-        return ClassVotes(nz // NUM_CLASSES, nz % NUM_CLASSES, flat[nz].astype(np.float32))
+    def __len__(self) -> int:
+        return int(self.weights.shape[0])
 
-    def dense_pooled(self, inverse: np.ndarray, n_rows: int) -> np.ndarray:
-        """(n_rows, C) float32 votes summed per new row, rows mapped through ``inverse``.
+    @property
+    def num_voxels(self) -> int:
+        return int(self.voxel_of[-1]) + 1 if len(self) else 0
 
-        One bincount per class keeps memory at the size of the output."""
-        target = inverse[self.row]
-        out = np.zeros((n_rows, NUM_CLASSES), dtype=np.float32)
-        for c in np.unique(self.cls):  # a loop over the (at most 20) classes, not over points
-            sel = self.cls == c
-            out[:, c] = np.bincount(target[sel], self.weight[sel], n_rows)
+    def voxel_centres(self) -> np.ndarray:
+        """(V, 3) float32 weighted mean position of each voxel."""
+        v = self.num_voxels
+        total = np.bincount(self.voxel_of, self.weights, v)
+        out = np.empty((v, 3), dtype=np.float32)
+        for j in range(3):
+            out[:, j] = np.bincount(self.voxel_of, self.xyz[j] * self.weights, v) / total
         return out
+
+    def voxel_probabilities(self) -> np.ndarray:
+        """(V, NUM_CLASSES) float32 class probabilities of each voxel."""
+        total = np.bincount(self.voxel_of, self.weights, self.num_voxels)
+        out = np.zeros((self.num_voxels, NUM_CLASSES), dtype=np.float32)
+        out[self.voxel_of, self.classes] = self.weights / total[self.voxel_of]
+        return out
+
+
+def _sorted_keys(xyz: np.ndarray, classes: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """(voxel, class) keys in ascending order and the permutation that sorts them.
+
+    Each axis gets only the bits its extent needs, so the point index usually fits in the low bits of
+    the same int64: one in-place ``sort`` then replaces the (slower) ``argsort``."""
+    n = xyz.shape[1]
+    key = np.zeros(n, dtype=np.int64)
+    for j in range(3):
+        k = np.floor(xyz[j] * (1.0 / voxel)).astype(np.int64)
+        k -= k.min()
+        bits = int(k.max()).bit_length()
+        if j and bits:
+            key <<= bits
+        key |= k
+    key <<= CLASS_BITS
+    key |= np.asarray(classes, np.int64)
+    index_bits = max(int(n - 1).bit_length(), 1)
+    if int(key.max()).bit_length() + index_bits <= 63:
+        key <<= index_bits
+        key |= np.arange(n, dtype=np.int64)
+        key.sort()
+        order = key & ((1 << index_bits) - 1)
+        key >>= index_bits
+        return key, order
+    order = np.argsort(key)
+    return key[order], order
+
+
+def aggregate(xyz: np.ndarray, classes: np.ndarray, weights: np.ndarray, voxel: float) -> ClassCells:
+    """Group weighted, classified points (``xyz`` of shape (3, N)) by (voxel, class)."""
+    xyz = np.asarray(xyz, dtype=np.float32)
+    n = xyz.shape[1]
+    if n == 0:
+        e = np.zeros(0)
+        return ClassCells(
+            np.zeros((3, 0), np.float32), e.astype(np.uint8), e.astype(np.float32), e.astype(np.int64)
+        )
+    if not np.isfinite(xyz).all():
+        raise ValueError("non-finite point coordinates")
+    key, order = _sorted_keys(xyz, classes, voxel)
+    boundary = np.empty(n, dtype=bool)
+    boundary[0] = True
+    np.not_equal(key[1:], key[:-1], out=boundary[1:])
+    starts = np.flatnonzero(boundary)
+    w = np.asarray(weights, np.float32)[order]
+    total = np.add.reduceat(w, starts)
+    means = np.empty((3, len(starts)), dtype=np.float32)
+    for j in range(3):
+        means[j] = np.add.reduceat(xyz[j][order] * w, starts) / total
+    group_key = key[starts]
+    voxel_key = group_key >> CLASS_BITS
+    new_voxel = np.empty(len(starts), dtype=bool)
+    new_voxel[0] = True
+    np.not_equal(voxel_key[1:], voxel_key[:-1], out=new_voxel[1:])
+    return ClassCells(
+        means, (group_key & ((1 << CLASS_BITS) - 1)).astype(np.uint8), total, np.cumsum(new_voxel) - 1
+    )
+
+
+def frame_votes(
+    points: np.ndarray, classes: np.ndarray | None, probabilities: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz (3, M), class, weight): one column per point with a hard class, one per (point, class)
+    with a non-zero probability."""
+    xyz = np.asarray(points, dtype=np.float32).T
+    if probabilities is not None:
+        row, cls = np.nonzero(probabilities > 0)
+        return xyz[:, row], cls, probabilities[row, cls]
+    n = len(points)
+    cls = np.zeros(n, np.int64) if classes is None else np.asarray(classes, np.int64)
+    return xyz, cls, np.ones(n, np.float32)
 
 
 def voxelize(
@@ -103,49 +157,131 @@ def voxelize(
 
     Probabilities come either as hard class indices ``classes`` (averaged as one-hot vectors) or as
     rows of ``probabilities``; returns (V, 3) float32 positions and (V, NUM_CLASSES) float32."""
-    if probabilities is not None:
-        row, cls = np.nonzero(probabilities > 0)
-        votes = ClassVotes(row, cls, probabilities[row, cls].astype(np.float32))
-    else:
-        votes = ClassVotes(
-            np.arange(len(points)), np.asarray(classes, np.int64), np.ones(len(points), np.float32)
-        )
-    centres, counts, inverse = voxel_means(points, np.ones(len(points)), voxel)
-    probs = votes.dense_pooled(inverse, len(counts)) / counts[:, None].astype(np.float32)
-    return centres.astype(np.float32), probs
+    cells = aggregate(*frame_votes(points, classes, probabilities), voxel)
+    return cells.voxel_centres(), cells.voxel_probabilities()
 
 
 @dataclass
-class _BufferedScan:
-    """A scan pre-aggregated into voxels of its own frame: halves what each window fuses again."""
+class BufferedScan:
+    """A scan pre-aggregated per (voxel, class) in its own frame, with its pose."""
 
-    centres: np.ndarray  # (V, 3) float32 mean point of each voxel, scan frame
-    counts: np.ndarray  # (V,) float32 points per voxel
-    votes: ClassVotes  # summed class probabilities per voxel
+    cells: ClassCells
     pose: np.ndarray  # T_world_scan
     timestamp: float
 
 
+def buffer_scan(frame: Frame, pose: np.ndarray, voxel_m: float) -> BufferedScan:
+    classes = None if frame.semantic is None else raw_to_index(frame.semantic)
+    cells = aggregate(*frame_votes(frame.points, classes, frame.probabilities), voxel_m)
+    return BufferedScan(cells, np.asarray(pose, float), frame.timestamp)
+
+
 @dataclass
-class _Window:
+class Window:
+    """A closed window: submap ``id`` over scans ``start``..``end`` (inclusive)."""
+
+    id: int
     start: int
-    end: int  # last scan index in the window (inclusive)
+    end: int
 
 
-class SubmapBuilder:
-    """Streams scans with their poses and emits each submap as soon as its window closes.
+class WindowTracker:
+    """Decides the windows from the scan positions alone.
 
     A window starting at scan s holds s, s+1, ... while the sensor stays within ``window_m`` (3D) of
     scan s. With ``stride_m`` 0 every scan starts a window; otherwise a new window starts once the
-    sensor is ``stride_m`` from the previous window's first scan. Only the scans of open windows are
-    kept in memory."""
+    sensor is ``stride_m`` from the previous window's first scan."""
 
     def __init__(self, cfg: SubmapConfig):
         self.cfg = cfg
-        self._scans: dict[int, _BufferedScan] = {}
-        self._open: list[_Window] = []
+        self._positions: dict[int, np.ndarray] = {}
+        self._open: list[list[int]] = []  # [start, end]
         self._last_start: int | None = None
         self._next_id = 0
+
+    def step(self, i: int, position: np.ndarray) -> tuple[list[Window], int]:
+        """Scan ``i`` arrived at ``position``: the windows it closed, and the first scan still needed."""
+        position = np.asarray(position, float)
+        self._positions[i] = position
+        closed, still_open = [], []
+        for w in self._open:
+            too_far = np.linalg.norm(position - self._positions[w[0]]) > self.cfg.window_m
+            if too_far or (i - w[0]) >= self.cfg.max_scans:
+                closed.append(self._close(w))
+            else:
+                w[1] = i
+                still_open.append(w)
+        self._open = still_open
+        if self._starts_window(position):
+            self._open.append([i, i])
+            self._last_start = i
+        keep_from = min([w[0] for w in self._open] + [self._last_start or 0])
+        for k in [k for k in self._positions if k < keep_from]:
+            del self._positions[k]
+        return closed, keep_from
+
+    def finish(self) -> list[Window]:
+        """Close the windows still open at the end of the sequence that span at least half a window."""
+        closed = [
+            self._close(w)
+            for w in self._open
+            if np.linalg.norm(self._positions[w[1]] - self._positions[w[0]]) >= 0.5 * self.cfg.window_m
+        ]
+        self._open = []
+        self._positions.clear()
+        return closed
+
+    def _starts_window(self, position: np.ndarray) -> bool:
+        if self._last_start is None or self.cfg.stride_m == 0:
+            return True
+        return np.linalg.norm(position - self._positions[self._last_start]) >= self.cfg.stride_m
+
+    def _close(self, w: list[int]) -> Window:
+        window = Window(self._next_id, w[0], w[1])
+        self._next_id += 1
+        return window
+
+
+class ScanStore:
+    """The buffered scans of the open windows; turns closed windows into pending submaps."""
+
+    def __init__(self, voxel_m: float):
+        self.voxel_m = voxel_m
+        self._scans: dict[int, BufferedScan] = {}
+
+    def __len__(self) -> int:
+        return len(self._scans)
+
+    def receive(
+        self, i: int, scan: BufferedScan | None, closed: list[Window], keep_from: int | None
+    ) -> list[PendingSubmap]:
+        if scan is not None:
+            self._scans[i] = scan
+        pending = [
+            PendingSubmap(
+                w.id,
+                np.arange(w.start, w.end + 1),
+                [self._scans[k] for k in range(w.start, w.end + 1)],
+                self.voxel_m,
+            )
+            for w in closed
+        ]
+        if keep_from is None:
+            self._scans.clear()
+        else:
+            for k in [k for k in self._scans if k < keep_from]:
+                del self._scans[k]
+        return pending
+
+
+class SubmapBuilder:
+    """Streams scans with their poses and emits each submap as soon as its window closes (see
+    ``WindowTracker``). Only the scans of open windows are kept in memory."""
+
+    def __init__(self, cfg: SubmapConfig):
+        self.cfg = cfg
+        self._tracker = WindowTracker(cfg)
+        self._store = ScanStore(cfg.voxel_m)
 
     def add(self, frame: Frame, pose: np.ndarray) -> list[Submap]:
         """Buffer one scan (its pose T_world_scan); return the submaps this scan closed."""
@@ -153,56 +289,20 @@ class SubmapBuilder:
 
     def add_pending(self, frame: Frame, pose: np.ndarray) -> list[PendingSubmap]:
         """Like ``add``, but the closed windows are returned unfused, to be built elsewhere."""
-        i = frame.index
-        self._scans[i] = _buffer(frame, pose, self.cfg.voxel_m)
-        position = pose[:3, 3]
-        closed = []
-        still_open = []
-        for w in self._open:
-            start_pos = self._scans[w.start].pose[:3, 3]
-            too_far = np.linalg.norm(position - start_pos) > self.cfg.window_m
-            if too_far or (i - w.start) >= self.cfg.max_scans:
-                closed.append(w)
-            else:
-                w.end = i
-                still_open.append(w)
-        self._open = still_open
-        if self._starts_window(i, position):
-            self._open.append(_Window(i, i))
-            self._last_start = i
-        pending = [self._pending(w) for w in closed]
-        self._prune()
-        return pending
+        scan = buffer_scan(frame, pose, self.cfg.voxel_m)
+        closed, keep_from = self._tracker.step(frame.index, scan.pose[:3, 3])
+        return self._store.receive(frame.index, scan, closed, keep_from)
+
+    @property
+    def buffered_scans(self) -> int:
+        """Scans held in memory (those of the open windows)."""
+        return len(self._store)
 
     def finish(self) -> list[Submap]:
         return [p.build() for p in self.finish_pending()]
 
     def finish_pending(self) -> list[PendingSubmap]:
-        """Close the windows still open at the end of the sequence that span at least half a window."""
-        pending = []
-        for w in self._open:
-            extent = np.linalg.norm(self._scans[w.end].pose[:3, 3] - self._scans[w.start].pose[:3, 3])
-            if extent >= 0.5 * self.cfg.window_m:
-                pending.append(self._pending(w))
-        self._open = []
-        self._scans.clear()
-        return pending
-
-    def _starts_window(self, i: int, position: np.ndarray) -> bool:
-        if self._last_start is None or self.cfg.stride_m == 0:
-            return True
-        return np.linalg.norm(position - self._scans[self._last_start].pose[:3, 3]) >= self.cfg.stride_m
-
-    def _prune(self) -> None:
-        keep_from = min([w.start for w in self._open] + [self._last_start or 0])
-        for i in [k for k in self._scans if k < keep_from]:
-            del self._scans[i]
-
-    def _pending(self, w: _Window) -> PendingSubmap:
-        scan_ids = np.arange(w.start, w.end + 1)
-        pending = PendingSubmap(self._next_id, scan_ids, [self._scans[i] for i in scan_ids], self.cfg.voxel_m)
-        self._next_id += 1
-        return pending
+        return self._store.receive(-1, None, self._tracker.finish(), None)
 
 
 @dataclass
@@ -211,7 +311,7 @@ class PendingSubmap:
 
     id: int
     scan_ids: np.ndarray
-    scans: list[_BufferedScan]
+    scans: list[BufferedScan]
     voxel_m: float
 
     @property
@@ -230,46 +330,29 @@ class PendingSubmap:
         return fuse_scans(self.id, self.scan_ids, self.scans, self.voxel_m)
 
 
-def _buffer(frame: Frame, pose: np.ndarray, voxel_m: float) -> _BufferedScan:
-    centres, counts, inverse = voxel_means(frame.points, np.ones(len(frame.points)), voxel_m)
-    votes = ClassVotes.from_frame(frame).pooled(inverse, len(counts))
-    return _BufferedScan(
-        centres.astype(np.float32), counts.astype(np.float32), votes, np.asarray(pose, float), frame.timestamp
-    )
-
-
-def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[_BufferedScan], voxel_m: float) -> Submap:
-    """One submap from consecutive scans, in the frame of the middle one.
-
-    Each scan arrives pre-aggregated into voxels of its own frame; its voxel means, weighted by their
-    point counts, are moved into the anchor frame and aggregated again, so a submap voxel's position
-    and probabilities are the means over the points that fell in it (to within the pre-aggregation)."""
+def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[BufferedScan], voxel_m: float) -> Submap:
+    """One submap from consecutive buffered scans, in the frame of the middle one."""
     mid = len(scans) // 2
     anchor_pose = scans[mid].pose
     inv_anchor = np.linalg.inv(anchor_pose)
-    clouds, rows, offset = [], [], 0
-    for s in scans:  # one vectorized transform per scan
-        rel = inv_anchor @ s.pose
-        clouds.append(transform_points(rel, s.centres))
-        rows.append(s.votes.row + offset)
-        offset += len(s.centres)
-    votes = ClassVotes(
-        np.concatenate(rows),
-        np.concatenate([s.votes.cls for s in scans]),
-        np.concatenate([s.votes.weight for s in scans]),
+    moved = []
+    for s in scans:  # one transform per scan, axis by axis
+        rel = (inv_anchor @ s.pose).astype(np.float32)
+        moved.append(rel[:3, :3] @ s.cells.xyz + rel[:3, 3:])
+    cells = aggregate(
+        np.concatenate(moved, axis=1),
+        np.concatenate([s.cells.classes for s in scans]),
+        np.concatenate([s.cells.weights for s in scans]),
+        voxel_m,
     )
-    centres, counts, inverse = voxel_means(
-        np.concatenate(clouds), np.concatenate([s.counts for s in scans]), voxel_m
-    )
-    probabilities = votes.dense_pooled(inverse, len(counts))
-    probabilities /= counts[:, None].astype(np.float32)
+    probabilities = cells.voxel_probabilities()
     return Submap(
         id=submap_id,
         scan_ids=np.asarray(scan_ids, dtype=np.int64),
         anchor_scan=int(scan_ids[mid]),
         pose=anchor_pose.copy(),
         timestamp=scans[mid].timestamp,
-        points=centres.astype(np.float32),
+        points=cells.voxel_centres(),
         probabilities=probabilities,
         labels=index_to_raw(probabilities.argmax(axis=1)),
     )
@@ -281,7 +364,7 @@ def submap_from_frames(
     """A submap from an explicit list of consecutive scans and their poses (T_world_scan)."""
     if not frames:
         raise ValueError("a submap needs at least one scan")
-    scans = [_buffer(f, p, voxel_m) for f, p in zip(frames, poses)]
+    scans = [buffer_scan(f, p, voxel_m) for f, p in zip(frames, poses)]
     return fuse_scans(submap_id, np.array([f.index for f in frames]), scans, voxel_m)
 
 

@@ -78,7 +78,7 @@ def _stream(cfg: SubmapConfig, n: int = 60):
     submaps, buffered = [], []
     for i in range(n):
         submaps += builder.add(_frame(i), _straight(i))
-        buffered.append(len(builder._scans))
+        buffered.append(builder.buffered_scans)
     submaps += builder.finish()
     return submaps, buffered
 
