@@ -177,3 +177,37 @@ def test_bad_sequence_is_one_error_line(tmp_path):
     assert res.returncode == 2
     assert "does not exist" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_bad_scan_mid_run_is_one_error_line(tiny, weights, tmp_path):
+    """A scan the odometry process cannot read stops the run with the file named, exit code 2."""
+    seq = tmp_path / "seq"
+    (seq / "velodyne").mkdir(parents=True)
+    for name in ("calib.txt", "times.txt", "poses.txt"):
+        (seq / name).symlink_to(tiny / name)
+    scans = sorted((tiny / "velodyne").glob("*.bin"))[:30]
+    for f in scans:
+        (seq / "velodyne" / f.name).symlink_to(f)
+    bad = seq / "velodyne" / scans[20].name
+    bad.unlink()
+    bad.write_bytes(scans[20].read_bytes()[:-6])  # not a whole number of points
+    res = _cli("run", str(seq), "--out", str(tmp_path / "out"), "--weights", str(weights), timeout=900)
+    assert res.returncode == 2, res.stderr[-3000:]
+    assert bad.name in res.stderr and "multiple of 16" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_pipeline_from_python_without_main_guard(tiny, weights, tmp_path):
+    """A user's plain script (no ``if __name__ == "__main__"``) runs the pipeline once, not again in
+    the odometry process."""
+    script = tmp_path / "slam.py"
+    script.write_text(
+        "from regrace_slam.config import Config\n"
+        "from regrace_slam.pipeline import SlamPipeline\n"
+        f"cfg = Config().model_copy(update={{'model': Config().model.model_copy(update={{'weights': {str(weights)!r}}})}})\n"
+        f"r = SlamPipeline(cfg).run({str(tiny)!r}, max_scans=25)\n"
+        "print('scans', len(r.slam))\n"
+    )
+    res = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.count("scans 25") == 1
