@@ -3,13 +3,14 @@
 KISS-ICP's Python bindings hold the GIL while they register a scan, so a thread running odometry
 stalls every other Python thread (measured here: a second thread got a quarter of a core while ICP
 ran). A separate process gives the loop stages the other core for real. The front-end sends each
-scan once, pre-aggregated into voxels, with the windows it closed, over a bounded queue; the
-back-end process assembles the windows and consumes them in order, so results do not depend on
-timing.
+scan once with its pose and the windows it closed, over a bounded queue; the back-end process
+pre-aggregates the scans into voxels (which balances the two cores' work), assembles the windows and
+consumes them in order, so results do not depend on timing.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import queue
 import sys
@@ -21,9 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from regrace_slam.config import Config
+from regrace_slam.io.kitti import Frame
 from regrace_slam.submaps import PendingSubmap, ScanStore, WindowTracker, buffer_scan
 
-QUEUE_SCANS = 64  # scans in flight (about 1.5 MB each): lets odometry run two windows ahead
+QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each): lets odometry run two windows ahead
 
 
 @dataclass
@@ -38,6 +40,16 @@ class FrontendError(RuntimeError):
     """The front-end process died without reporting an error (killed, out of memory)."""
 
 
+def _for_fusion(frame: Frame) -> Frame:
+    """What fusion needs of a scan, in fewer bytes (float32 points, no intensity): half the copy."""
+    return dataclasses.replace(
+        frame,
+        points=np.asarray(frame.points, dtype=np.float32),
+        intensity=np.zeros(0, dtype=np.float32),
+        instance=None,
+    )
+
+
 def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_q, scans_done) -> None:
     """Body of the front-end process: every message goes through ``out_q`` in order."""
     from threadpoolctl import threadpool_limits
@@ -49,7 +61,7 @@ def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_
             odo_cache = OdometryCache(*cache_spec) if cache_spec is not None else None
             odom = KissOdometry(cfg.odometry)
             tracker = WindowTracker(cfg.submaps)
-            seconds = {"odometry": 0.0, "submap": 0.0}
+            seconds = {"odometry": 0.0}
             for i in range(n):
                 t0 = time.perf_counter()
                 frame = sequence.frame(i)
@@ -60,16 +72,13 @@ def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_
                     pose = odom.register(frame)
                     if odo_cache is not None and (i + 1) % 100 == 0:
                         odo_cache.save(odom.poses)
-                t1 = time.perf_counter()
-                scan = buffer_scan(frame, pose, cfg.submaps.voxel_m)
                 closed, keep_from = tracker.step(i, pose[:3, 3])
-                seconds["odometry"] += t1 - t0
-                seconds["submap"] += time.perf_counter() - t1
-                out_q.put(("scan", (i, scan, closed, keep_from)))
+                seconds["odometry"] += time.perf_counter() - t0
+                out_q.put(("scan", (i, _for_fusion(frame), pose, closed, keep_from)))
                 scans_done.value = i + 1
             if odo_cache is not None:
                 odo_cache.save(odom.poses)
-            out_q.put(("scan", (-1, None, tracker.finish(), None)))
+            out_q.put(("scan", (-1, None, None, tracker.finish(), None)))
             out_q.put(("done", FrontendResult(np.asarray(odom.poses), seconds)))
     except KeyboardInterrupt:
         pass  # the parent sees the interrupt too and stops the run
@@ -97,6 +106,8 @@ class Frontend:
         ctx = mp.get_context(_start_method())
         self._queue = ctx.Queue(maxsize=QUEUE_SCANS)
         self._store = ScanStore(cfg.submaps.voxel_m)
+        self._voxel_m = cfg.submaps.voxel_m
+        self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
         self._process = ctx.Process(
             target=_frontend_main,
@@ -131,8 +142,13 @@ class Frontend:
                     ) from None
                 continue
             if kind == "scan":
-                yield from self._store.receive(*payload)
+                i, frame, pose, closed, keep_from = payload
+                t0 = time.perf_counter()
+                scan = buffer_scan(frame, pose, self._voxel_m) if frame is not None else None
+                self._buffer_seconds += time.perf_counter() - t0
+                yield from self._store.receive(i, scan, closed, keep_from)
             elif kind == "done":
+                payload.seconds["submap"] = self._buffer_seconds
                 self.result = payload
                 return
             else:
