@@ -99,3 +99,27 @@ def test_one_submap_per_scan():
     submaps, _ = _stream(SubmapConfig(window_m=20.0, stride_m=0.0), n=40)
     starts = [int(s.scan_ids[0]) for s in submaps]
     assert starts[:19] == list(range(19))
+
+
+@pytest.mark.parametrize("spread_m", [30.0, 2.0e4])  # the second needs the argsort fallback
+def test_aggregation_matches_a_plain_group_by(spread_m):
+    from regrace_slam.submaps import _sorted_keys
+
+    rng = np.random.default_rng(1)
+    n = 3000
+    points = rng.uniform(-spread_m, spread_m, (n, 3))
+    points[: n // 2] = points[n // 2 :] + rng.normal(0, 0.02, (n - n // 2, 3))  # shared voxels
+    classes = rng.integers(0, 4, n)
+    centres, probs = voxelize(points, classes, None, 0.5)
+    groups: dict[tuple, list[int]] = {}
+    for i, key in enumerate(map(tuple, np.floor(points.astype(np.float32) / 0.5).astype(np.int64))):
+        groups.setdefault(key, []).append(i)
+    assert len(centres) == len(groups)
+    # Each output voxel's mean lies in its own voxel: match the two by the voxel key.
+    found = [groups[k] for k in map(tuple, np.floor(centres / 0.5).astype(np.int64))]
+    ref_centres = np.array([points[idx].mean(axis=0) for idx in found])
+    np.testing.assert_allclose(centres, ref_centres, atol=1e-3 * max(1.0, spread_m / 30))
+    ref_probs = np.array([np.bincount(classes[idx], minlength=probs.shape[1]) / len(idx) for idx in found])
+    np.testing.assert_allclose(probs, ref_probs, atol=1e-6)
+    key, perm = _sorted_keys(points.astype(np.float32).T, classes, 0.5)
+    assert np.all(np.diff(key) >= 0) and np.array_equal(np.sort(perm), np.arange(n))
