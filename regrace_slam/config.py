@@ -89,6 +89,9 @@ class ModelConfig(Section):
 
 class TrainingConfig(Section):
     positive_m: float = Field(3.0, gt=0)
+    positive_min_gap_s: float = Field(
+        0.0, ge=0, description="positives at least this far apart in time; 30 trains on revisits only"
+    )
     negative_m: float = Field(20.0, gt=0)
     margin: float = Field(1.0, gt=0)
     lr: float = Field(1e-4, gt=0)

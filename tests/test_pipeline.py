@@ -204,7 +204,8 @@ def test_pipeline_from_python_without_main_guard(tiny, weights, tmp_path):
     script.write_text(
         "from regrace_slam.config import Config\n"
         "from regrace_slam.pipeline import SlamPipeline\n"
-        f"cfg = Config().model_copy(update={{'model': Config().model.model_copy(update={{'weights': {str(weights)!r}}})}})\n"
+        "cfg = Config()\n"
+        f"cfg.model.weights = {str(weights)!r}\n"
         f"r = SlamPipeline(cfg).run({str(tiny)!r}, max_scans=25)\n"
         "print('scans', len(r.slam))\n"
     )

@@ -87,15 +87,17 @@ class PlaceSet:
             names=names or [f"seq{i}" for i in range(len(sequences))],
         )
 
-    def positives(self, positive_m: float) -> list[np.ndarray]:
-        """For each submap, the other submaps of its sequence within ``positive_m`` in XY."""
+    def positives(self, positive_m: float, min_gap_s: float = 0.0) -> list[np.ndarray]:
+        """For each submap, the other submaps of its sequence within ``positive_m`` in XY and at least
+        ``min_gap_s`` apart in time (0: any; 30: revisits only, the pairs loop closure must match)."""
         out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(self)
         for s in np.unique(self.sequence):
             members = np.flatnonzero(self.sequence == s)
             near = cKDTree(self.positions[members]).query_ball_point(self.positions[members], positive_m)
             for row, nbrs in zip(members, near, strict=True):
                 idx = members[np.asarray(nbrs, dtype=np.int64)]
-                out[row] = idx[idx != row]
+                gap = np.abs(self.timestamps[idx] - self.timestamps[row])
+                out[row] = idx[(idx != row) & (gap >= min_gap_s)]
         return out
 
     def relations(

@@ -65,7 +65,7 @@ class Trainer:
         self.history: list[dict] = []
         self.seconds = 0.0
         self.untrained: dict | None = None
-        self._positives = train.positives(self.tc.positive_m)
+        self._positives = train.positives(self.tc.positive_m, self.tc.positive_min_gap_s)
         self._optimizer: torch.optim.Optimizer | None = None
         self._scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
         self._stage: str | None = None

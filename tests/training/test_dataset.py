@@ -79,3 +79,20 @@ def test_submaps_without_objects_are_never_queries(tiny_worlds):
     positives = places.positives(3.0)
     queries = training_queries(places, positives)
     assert 3 not in queries and 2 in queries
+
+
+def test_positives_with_a_time_gap_are_revisits_only():
+    from regrace_slam.objects.assemble import empty_objects
+
+    # A straight pass at 1 m per second, then the same street again 100 s later.
+    x = np.concatenate([np.arange(10.0), np.arange(10.0)])
+    t = np.concatenate([np.arange(10.0), 100.0 + np.arange(10.0)])
+    poses = np.tile(np.eye(4), (20, 1, 1))
+    poses[:, 0, 3] = x
+    objs = [empty_objects(k, 8) for k in range(20)]
+    places = PlaceSet.from_memory([(objs, poses, t)], points_per_object=8)
+    any_gap = places.positives(2.5)
+    revisits = places.positives(2.5, min_gap_s=30.0)
+    assert {1, 2, 10, 11, 12} == set(any_gap[0].tolist())
+    assert {10, 11, 12} == set(revisits[0].tolist())
+    assert {0, 1, 2, 3, 4} == set(revisits[12].tolist())
