@@ -139,8 +139,10 @@ class RegistrationConfig(Section):
 
 class BackendConfig(Section):
     prior_sigmas: list[float] = Field([1e-3] * 6, min_length=6, max_length=6)
-    # (roll, pitch, yaw in rad, x, y, z in m): GTSAM's Pose3 order, rotation first.
-    odometry_sigmas: list[float] = Field([0.01, 0.01, 0.01, 0.1, 0.1, 0.1], min_length=6, max_length=6)
+    # (roll, pitch, yaw in rad, x, y, z in m): GTSAM's Pose3 order, rotation first. Per edge of one
+    # submap stride (10 m): 1 % in translation, 0.06 deg in rotation, a little above KISS-ICP's drift
+    # on the simulated and real sequences (0.5-0.7 %, 0.25-0.35 deg per 100 m).
+    odometry_sigmas: list[float] = Field([0.001, 0.001, 0.001, 0.1, 0.1, 0.1], min_length=6, max_length=6)
     # With scaling on, odometry_sigmas hold for odometry_reference_m of travel and grow with
     # sqrt(distance / odometry_reference_m) (random-walk drift), never below odometry_min_distance_m.
     odometry_scale_with_distance: bool = False

@@ -96,10 +96,13 @@ def test_odometry_noise_scales_with_distance():
     assert near[5, 5] == pytest.approx(0.1**2, rel=0.01)
 
 
+LAP_ODOMETRY_SIGMAS = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]  # the lap's odometry turns 0.01 rad too much per step
+
+
 def _lap_graph(cfg: BackendConfig, false_loop: bool):
     truth = _square_drive()
     odom = _drifted(truth)
-    graph = PoseGraph(cfg)
+    graph = PoseGraph(cfg.model_copy(update={"odometry_sigmas": LAP_ODOMETRY_SIGMAS}))
     for i, T in enumerate(odom):
         graph.add_submap(i, T)
     true_handles = []
