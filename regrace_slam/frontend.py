@@ -106,7 +106,6 @@ class Frontend:
         ctx = mp.get_context(_start_method())
         self._queue = ctx.Queue(maxsize=QUEUE_SCANS)
         self._store = ScanStore(cfg.submaps.voxel_m)
-        self._voxel_m = cfg.submaps.voxel_m
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
         self._process = ctx.Process(
@@ -144,7 +143,7 @@ class Frontend:
             if kind == "scan":
                 i, frame, pose, closed, keep_from = payload
                 t0 = time.perf_counter()
-                scan = buffer_scan(frame, pose, self._voxel_m) if frame is not None else None
+                scan = buffer_scan(frame, pose, self._store.voxel_m) if frame is not None else None
                 self._buffer_seconds += time.perf_counter() - t0
                 yield from self._store.receive(i, scan, closed, keep_from)
             elif kind == "done":

@@ -33,7 +33,6 @@ class Submap:
         return self.pose[:3, 3]
 
 
-KEY_BITS = 18  # per axis: a submap may span 2^18 voxels (26 km at 0.1 m)
 CLASS_BITS = 5
 assert NUM_CLASSES <= 1 << CLASS_BITS
 
@@ -84,17 +83,20 @@ def _sorted_keys(xyz: np.ndarray, classes: np.ndarray, voxel: float) -> tuple[np
     the same int64: one in-place ``sort`` then replaces the (slower) ``argsort``."""
     n = xyz.shape[1]
     key = np.zeros(n, dtype=np.int64)
+    key_bits = CLASS_BITS
     for j in range(3):
         k = np.floor(xyz[j] * (1.0 / voxel)).astype(np.int64)
         k -= k.min()
         bits = int(k.max()).bit_length()
-        if j and bits:
-            key <<= bits
+        key_bits += bits
+        if key_bits > 63:
+            raise ValueError(f"points span too many {voxel} m voxels to key them in 64 bits")
+        key <<= bits
         key |= k
     key <<= CLASS_BITS
     key |= np.asarray(classes, np.int64)
     index_bits = max(int(n - 1).bit_length(), 1)
-    if int(key.max()).bit_length() + index_bits <= 63:
+    if key_bits + index_bits <= 63:
         key <<= index_bits
         key |= np.arange(n, dtype=np.int64)
         key.sort()
@@ -103,6 +105,14 @@ def _sorted_keys(xyz: np.ndarray, classes: np.ndarray, voxel: float) -> tuple[np
         return key, order
     order = np.argsort(key)
     return key[order], order
+
+
+def _run_starts(sorted_values: np.ndarray) -> np.ndarray:
+    """True where a sorted array starts a run of equal values."""
+    starts = np.empty(len(sorted_values), dtype=bool)
+    starts[:1] = True
+    np.not_equal(sorted_values[1:], sorted_values[:-1], out=starts[1:])
+    return starts
 
 
 def aggregate(xyz: np.ndarray, classes: np.ndarray, weights: np.ndarray, voxel: float) -> ClassCells:
@@ -117,22 +127,18 @@ def aggregate(xyz: np.ndarray, classes: np.ndarray, weights: np.ndarray, voxel: 
     if not np.isfinite(xyz).all():
         raise ValueError("non-finite point coordinates")
     key, order = _sorted_keys(xyz, classes, voxel)
-    boundary = np.empty(n, dtype=bool)
-    boundary[0] = True
-    np.not_equal(key[1:], key[:-1], out=boundary[1:])
-    starts = np.flatnonzero(boundary)
+    starts = np.flatnonzero(_run_starts(key))
     w = np.asarray(weights, np.float32)[order]
     total = np.add.reduceat(w, starts)
     means = np.empty((3, len(starts)), dtype=np.float32)
     for j in range(3):
         means[j] = np.add.reduceat(xyz[j][order] * w, starts) / total
     group_key = key[starts]
-    voxel_key = group_key >> CLASS_BITS
-    new_voxel = np.empty(len(starts), dtype=bool)
-    new_voxel[0] = True
-    np.not_equal(voxel_key[1:], voxel_key[:-1], out=new_voxel[1:])
     return ClassCells(
-        means, (group_key & ((1 << CLASS_BITS) - 1)).astype(np.uint8), total, np.cumsum(new_voxel) - 1
+        means,
+        (group_key & ((1 << CLASS_BITS) - 1)).astype(np.uint8),
+        total,
+        np.cumsum(_run_starts(group_key >> CLASS_BITS)) - 1,
     )
 
 
@@ -255,6 +261,8 @@ class ScanStore:
     def receive(
         self, i: int, scan: BufferedScan | None, closed: list[Window], keep_from: int | None
     ) -> list[PendingSubmap]:
+        """Store scan ``i`` (None at the end), build the ``closed`` windows, drop scans before
+        ``keep_from`` (None: all)."""
         if scan is not None:
             self._scans[i] = scan
         pending = [

@@ -12,6 +12,16 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 KITTI = SHARED_DATA / "kitti"
 
 
+@pytest.fixture
+def one_thread():
+    """Torch and BLAS on one thread, as inside the pipeline: the network tests run beside other
+    CPU-heavy processes, where extra threads only add contention."""
+    from regrace_slam.runtime import limited_threads
+
+    with limited_threads(1):
+        yield
+
+
 @pytest.fixture(scope="session")
 def kitti_dir() -> Path:
     if not (KITTI / "real" / "00" / "velodyne").is_dir():

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from regrace_slam.config import Config
 from regrace_slam.training.dataset import PlaceSet
@@ -14,11 +13,8 @@ POINTS = 16
 
 
 @pytest.fixture(autouse=True)
-def single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def single_thread(one_thread):
+    """Every test here on one thread (``one_thread`` in tests/conftest.py)."""
 
 
 def tiny_config(**training) -> Config:
