@@ -47,45 +47,61 @@ def _point_components(xyz: np.ndarray, eps: float) -> np.ndarray:
     return comp
 
 
+KEY_BITS = 21  # bits per axis of a packed cell key
+
+
 def _cell_components(xyz: np.ndarray, eps: float) -> np.ndarray | None:
     """Components of the eps-graph, computed on grid cells instead of point pairs.
 
-    Cells of side eps / 2.5 are cliques (their diagonal is under eps). Two cells are joined for sure
-    when the bounding spheres of their points are within eps of each other, never when they are more
-    than eps apart; only the pairs in between that would join two different components are checked
-    point by point. Same result as ``_point_components``, with far fewer pairs (a 0.1 m voxel on a
-    wall has about 80 voxels within 0.5 m, a 0.2 m cell about 20 cells within range). None when the
+    Cells have side eps / sqrt(6): a cell is a clique (diagonal under eps), and so is any pair of
+    face-adjacent cells (no two of their points are more than eps apart), which joins most cells for
+    the price of three sorted lookups. Of the remaining cell pairs within reach, only those between
+    two different components matter: they are joined for sure when the bounding spheres of their
+    points are within eps of each other, never when they are more than eps apart, and checked point
+    by point in between. Same result as ``_point_components`` with far fewer pairs. None when the
     points span too many cells to index."""
-    side = eps / 2.5
+    side = eps / np.sqrt(6.0) * (1.0 - 1e-9)
     keys = np.floor(xyz / side).astype(np.int64)
     keys -= keys.min(axis=0)
-    if keys.max() >= 1 << 21:
+    if keys.max() >= (1 << KEY_BITS) - 1:  # the +1 neighbour lookups must not carry into the next axis
         return None
-    packed = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
-    _, cell, count = np.unique(packed, return_inverse=True, return_counts=True)
+    packed = (keys[:, 0] << 2 * KEY_BITS) | (keys[:, 1] << KEY_BITS) | keys[:, 2]
+    cell_keys, cell, count = np.unique(packed, return_inverse=True, return_counts=True)
     n_cells = count.shape[0]
+    face = []
+    for step in (1 << 2 * KEY_BITS, 1 << KEY_BITS, 1):
+        pos = np.minimum(np.searchsorted(cell_keys, cell_keys + step), n_cells - 1)
+        src = np.flatnonzero(cell_keys[pos] == cell_keys + step)
+        face.append(np.stack([src, pos[src]], axis=1))
+    comp = _graph_components(n_cells, np.concatenate(face))
+
     centre = np.stack([np.bincount(cell, weights=xyz[:, a], minlength=n_cells) for a in range(3)], 1)
     centre /= count[:, None]
     radius = np.zeros(n_cells)
     np.maximum.at(radius, cell, np.linalg.norm(xyz - centre[cell], axis=1))
-
     pairs = cKDTree(centre).query_pairs(eps + 2.0 * float(radius.max()), output_type="ndarray")
+    pairs = pairs[comp[pairs[:, 0]] != comp[pairs[:, 1]]]
     a, b = pairs[:, 0], pairs[:, 1]
     diff = centre[a] - centre[b]
     gap2 = np.einsum("ij,ij->i", diff, diff)
     reach = radius[a] + radius[b]
     sure = (reach <= eps) & (gap2 <= (eps - reach) ** 2)
-    comp = _graph_components(n_cells, pairs[sure])
+    comp = _merge(comp, pairs[sure])
     maybe = ~sure & (gap2 <= (eps + reach) ** 2) & (comp[a] != comp[b])
-    joined = _exact_cell_links(xyz, cell, count, pairs[maybe], eps)
-    if len(joined):
-        comp = _graph_components(int(comp.max()) + 1, comp[joined])[comp]
+    comp = _merge(comp, _exact_cell_links(xyz, cell, count, pairs[maybe], eps))
     # Isolated points: alone in their cell and in their component.
     cells_per_comp = np.bincount(comp, minlength=n_cells)
     lonely = (count == 1) & (cells_per_comp[comp] == 1)
     out = comp[cell]
     out[lonely[cell]] = NOISE
     return out
+
+
+def _merge(comp: np.ndarray, links: np.ndarray) -> np.ndarray:
+    """Component ids after joining the cells of each pair in ``links``."""
+    if len(links) == 0:
+        return comp
+    return _graph_components(int(comp.max()) + 1, comp[links])[comp]
 
 
 def _exact_cell_links(

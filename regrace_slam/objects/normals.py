@@ -95,7 +95,7 @@ def object_normals(
     tree = cKDTree(local_points + shift[point_object])
     k = min(k, object_points.shape[0])
     dist, idx = tree.query(
-        local_queries + shift[query_object], k=k, distance_upper_bound=2.0 * radius, workers=-1
+        local_queries + shift[query_object], k=k, distance_upper_bound=2.0 * radius, workers=1
     )
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
