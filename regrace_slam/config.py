@@ -112,6 +112,14 @@ class TrainingConfig(Section):
 class LoopConfig(Section):
     time_exclusion_s: float = Field(30.0, ge=0)
     top_k: int = Field(20, ge=1)
+    matching: Literal["nearest", "mutual"] = Field(
+        "nearest",
+        description="object matches: each object's match_k nearest of its class both ways (nearest), "
+        "or the reference's mutual nearest neighbours, found by random RANSAC samples (mutual)",
+    )
+    match_k: int = Field(3, ge=1, description="neighbours per object for matching: nearest")
+    max_edges: int = Field(16, ge=1, description="nearest: best-supported compatible pairs made triangles")
+    max_triangles: int = Field(32, ge=1, description="nearest: best-supported triangles solved per candidate")
     ransac_iterations: int = Field(1000, ge=1, description="samples drawn per candidate")
     ransac_max_models: int = Field(256, ge=1, description="passing samples solved per candidate")
     ransac_sample: int = Field(4, ge=3)

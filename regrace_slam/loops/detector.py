@@ -1,9 +1,17 @@
 """Revisit detection: retrieve by global descriptor, then re-rank by geometric consistency.
 
 The descriptor alone confuses look-alike places; the objects' layout does not. Each of the top-k
-candidates gets mutual-nearest-neighbour object matches, a RANSAC model over the matched centres and
-the consistency score C over the model's inliers; the candidate with the highest C wins, and it is
-a revisit if C exceeds the configured threshold. RANSAC runs for all candidates in one batch.
+candidates gets object matches, a rigid model over the matched centres and the consistency score C
+over the model's inliers (each object counted once); the candidate with the highest C wins, and it
+is a revisit if C exceeds the configured threshold. All candidates of a query are solved in one batch.
+
+Matching (``LoopConfig.matching``): the reference's mutual nearest neighbours with random RANSAC
+samples, or, the default, each object's k nearest objects of its class in both directions with the
+compatibility-guided model search. Measured on a held-out simulated town (DESIGN.md section 5
+protocols): mutual matches hold the right counterpart for 1-2 objects of a revisit on average and
+RANSAC then registers 16-19 % of the pairs within 20 m; the k = 3 matches hold it for ~9 objects,
+and the guided search registers 97 % and raises the consistency variant's F1max at 3 m from 0.77
+to 0.88 (README, "Loop closure").
 """
 
 from __future__ import annotations
@@ -15,8 +23,8 @@ import numpy as np
 from regrace_slam.config import LoopConfig
 from regrace_slam.loops.consistency import consistency_score
 from regrace_slam.loops.database import DescriptorDatabase, Retrieval, VectorIndex
-from regrace_slam.loops.matching import mutual_nearest_neighbours
-from regrace_slam.loops.ransac import ransac_rigid_batch
+from regrace_slam.loops.matching import mutual_nearest_neighbours, nearest_matches
+from regrace_slam.loops.ransac import compatible_rigid_batch, ransac_rigid_batch
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.types import SubmapObjects
 
@@ -56,6 +64,7 @@ class LoopDetection:
 class _Entry:
     centres: np.ndarray
     features: np.ndarray
+    labels: np.ndarray
 
 
 class LoopDetector:
@@ -75,7 +84,9 @@ class LoopDetector:
             raise ValueError(f"submap {descriptor.submap_id} is already in the loop detector")
         self.database.add(descriptor.submap_id, timestamp, descriptor.global_descriptor)
         self._entries[descriptor.submap_id] = _Entry(
-            np.asarray(objects.centres, dtype=np.float64), np.asarray(descriptor.object_features)
+            np.asarray(objects.centres, dtype=np.float64),
+            np.asarray(descriptor.object_features),
+            np.asarray(objects.labels),
         )
 
     def retrieve(self, descriptor: SubmapDescriptor, timestamp: float) -> Retrieval:
@@ -91,25 +102,41 @@ class LoopDetector:
         matches, src, dst = [], [], []
         for cid in retrieval.ids:
             entry = self._entries[int(cid)]
-            m = mutual_nearest_neighbours(descriptor.object_features, entry.features)
+            if cfg.matching == "mutual":
+                m = mutual_nearest_neighbours(descriptor.object_features, entry.features)
+            else:
+                m = nearest_matches(
+                    descriptor.object_features, entry.features, cfg.match_k, objects.labels, entry.labels
+                )
             matches.append(m)
             src.append(entry.centres[m[:, 1]])
             dst.append(q_centres[m[:, 0]])
-        models = ransac_rigid_batch(
-            src,
-            dst,
-            cfg.ransac_iterations,
-            cfg.ransac_sample,
-            cfg.edge_ratio,
-            cfg.inlier_m,
-            cfg.seed,
-            cfg.ransac_max_models,
-        )
+        if cfg.matching == "mutual":
+            models = ransac_rigid_batch(
+                src,
+                dst,
+                cfg.ransac_iterations,
+                cfg.ransac_sample,
+                cfg.edge_ratio,
+                cfg.inlier_m,
+                cfg.seed,
+                cfg.ransac_max_models,
+            )
+        else:
+            models = compatible_rigid_batch(
+                src,
+                dst,
+                cfg.edge_ratio,
+                cfg.consistency_tolerance_m,
+                cfg.inlier_m,
+                cfg.max_edges,
+                cfg.max_triangles,
+            )
         out = []
         for cid, dist, m, s, d, model in zip(
             retrieval.ids, retrieval.distances, matches, src, dst, models, strict=True
         ):
-            inl = model.inliers
+            inl = _one_to_one(m, s, d, model.transform, model.inliers)
             score = consistency_score(d[inl], s[inl], cfg.consistency_tolerance_m)
             out.append(CandidateScore(int(cid), float(dist), score, model.transform, m[inl], len(m)))
         return out
@@ -134,6 +161,21 @@ class LoopDetector:
             b.descriptor_distance,
             scored,
         )
+
+
+def _one_to_one(
+    matches: np.ndarray, src: np.ndarray, dst: np.ndarray, transform: np.ndarray, inliers: np.ndarray
+) -> np.ndarray:
+    """Indices of the inliers with each object used at most once on either side (the one the model
+    fits best), so that several matches of one object do not count twice in the score."""
+    idx = np.flatnonzero(inliers)
+    if idx.size < 2:
+        return idx
+    resid = np.linalg.norm(src[idx] @ transform[:3, :3].T + transform[:3, 3] - dst[idx], axis=1)
+    idx = idx[np.argsort(resid, kind="stable")]
+    idx = idx[np.sort(np.unique(matches[idx, 0], return_index=True)[1])]
+    idx = idx[np.sort(np.unique(matches[idx, 1], return_index=True)[1])]
+    return np.sort(idx)
 
 
 def _check_pair(descriptor: SubmapDescriptor, objects: SubmapObjects) -> None:

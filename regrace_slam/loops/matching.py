@@ -1,7 +1,9 @@
-"""Object correspondences between two submaps: mutual nearest neighbours in feature space.
+"""Object correspondences between two submaps, by distance in feature space.
 
-Mutuality keeps the matches RANSAC sees mostly right without a ratio threshold to tune: an object
-is matched only if each is the other's closest in the other submap."""
+Mutual nearest neighbours (the reference) keep few, mostly right matches, and miss the right one
+whenever a look-alike is closer. The k nearest neighbours of the same class, both ways, keep the
+right match far more often, at the price of many wrong ones, which the compatibility-guided model
+search (``compatible_rigid_batch``) is built to sort out."""
 
 from __future__ import annotations
 
@@ -25,3 +27,35 @@ def mutual_nearest_neighbours(features_a: np.ndarray, features_b: np.ndarray) ->
     b_to_a = d.argmin(axis=0)
     ia = np.flatnonzero(b_to_a[a_to_b] == np.arange(len(features_a)))
     return np.stack([ia, a_to_b[ia]], axis=1).astype(np.int64)
+
+
+def nearest_matches(
+    features_a: np.ndarray,
+    features_b: np.ndarray,
+    k: int,
+    labels_a: np.ndarray | None = None,
+    labels_b: np.ndarray | None = None,
+) -> np.ndarray:
+    """(K, 2) int64 unique pairs (i in a, j in b), sorted: each object's ``k`` nearest objects of the
+    other submap, in both directions, among those of its own class when labels are given (an object
+    keeps its class on a revisit; label-free objects all share class 0)."""
+    na, nb = len(features_a), len(features_b)
+    if na == 0 or nb == 0 or k < 1:
+        return np.zeros((0, 2), dtype=np.int64)
+    d = squared_distances(features_a, features_b)
+    if labels_a is not None and labels_b is not None:
+        same = np.asarray(labels_a)[:, None] == np.asarray(labels_b)[None, :]
+        d = np.where(same, d, np.inf)
+    ka, kb = min(k, nb), min(k, na)
+    a_side = np.argsort(d, axis=1, kind="stable")[:, :ka]
+    b_side = np.argsort(d, axis=0, kind="stable")[:kb, :]
+    keys = np.unique(
+        np.concatenate(
+            [
+                np.repeat(np.arange(na), ka) * nb + a_side.ravel(),
+                b_side.T.ravel() * nb + np.repeat(np.arange(nb), kb),
+            ]
+        )
+    )
+    pairs = np.stack([keys // nb, keys % nb], axis=1).astype(np.int64)
+    return pairs[np.isfinite(d[pairs[:, 0], pairs[:, 1]])]

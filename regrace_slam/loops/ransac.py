@@ -68,8 +68,13 @@ def _draw_samples(rng: np.random.Generator, counts: np.ndarray, hypotheses: int,
 
 
 def _distances(points: np.ndarray) -> np.ndarray:
-    """(B, K, 3) -> (B, K, K) distances between the points of each set."""
-    return np.linalg.norm(points[:, :, None, :] - points[:, None, :, :], axis=-1)
+    """(B, K, 3) -> (B, K, K) distances between the points of each set.
+
+    Through the Gram matrix (one batched product) rather than the (B, K, K, 3) differences: several
+    times faster, and exact enough about a submap origin (float64, coordinates of metres)."""
+    sq = np.einsum("bki,bki->bk", points, points)
+    d2 = sq[:, :, None] + sq[:, None, :] - 2.0 * (points @ np.swapaxes(points, 1, 2))
+    return np.sqrt(np.maximum(d2, 0.0))
 
 
 def ransac_rigid_batch(
@@ -123,6 +128,18 @@ def ransac_rigid_batch(
     return results
 
 
+def _padded(src: list[np.ndarray], dst: list[np.ndarray], cnt: np.ndarray):
+    """(B, K, 3) source and target sets padded with zeros, and the (B, K) mask of real matches."""
+    kmax = int(cnt.max())
+    bsz = len(src)
+    s_pad = np.zeros((bsz, kmax, 3))
+    d_pad = np.zeros((bsz, kmax, 3))
+    for row in range(bsz):
+        s_pad[row, : cnt[row]] = src[row]
+        d_pad[row, : cnt[row]] = dst[row]
+    return s_pad, d_pad, np.arange(kmax)[None, :] < cnt[:, None]
+
+
 def _ransac_group(
     src: list[np.ndarray],
     dst: list[np.ndarray],
@@ -136,17 +153,9 @@ def _ransac_group(
     refinements: int,
 ) -> list[RansacResult]:
     """``ransac_rigid_batch`` for sets of at least ``size`` matches each, padded into one array."""
-    kmax = int(cnt.max())
-    bsz = len(src)
-    s_pad = np.zeros((bsz, kmax, 3))
-    d_pad = np.zeros((bsz, kmax, 3))
-    valid = np.arange(kmax)[None, :] < cnt[:, None]
-    for row in range(bsz):
-        s_pad[row, : cnt[row]] = src[row]
-        d_pad[row, : cnt[row]] = dst[row]
-
+    s_pad, d_pad, valid = _padded(src, dst, cnt)
     idx = _draw_samples(rng, cnt, iterations, size)  # (B, H, S)
-    rows = np.arange(bsz)[:, None]
+    rows = np.arange(len(src))[:, None]
     # Edge-length check on every pair of the sample, looked up in a per-set table of which match
     # pairs keep their distance (min/max >= edge_ratio); coincident points (0/0) fail it.
     ds, dd = _distances(s_pad), _distances(d_pad)
@@ -158,18 +167,31 @@ def _ransac_group(
     if max_models is not None:
         keep &= np.cumsum(keep, axis=1) <= max_models
     bi, hi = np.nonzero(keep)
+    return _best_models(s_pad, d_pad, valid, cnt, bi, idx[bi, hi], inlier_m, refinements)
 
+
+def _best_models(
+    s_pad: np.ndarray,
+    d_pad: np.ndarray,
+    valid: np.ndarray,
+    cnt: np.ndarray,
+    bi: np.ndarray,
+    smp: np.ndarray,
+    inlier_m: float,
+    refinements: int,
+) -> list[RansacResult]:
+    """Solve the samples ``smp`` (V, S) of sets ``bi`` (V,), keep each set's best model (most
+    inliers, then smallest residual sum) and refit it on its inliers ``refinements`` times."""
+    bsz = s_pad.shape[0]
     best_tf = np.tile(np.eye(4), (bsz, 1, 1))
-    best_in = np.zeros((bsz, kmax), dtype=bool)
+    best_in = np.zeros(valid.shape, dtype=bool)
     if bi.size:
-        smp = idx[bi, hi]  # (V, S)
         models = kabsch(s_pad[bi[:, None], smp], d_pad[bi[:, None], smp])  # (V, 4, 4)
         moved = s_pad[bi] @ np.swapaxes(models[:, :3, :3], 1, 2) + models[:, None, :3, 3]
         resid = np.linalg.norm(moved - d_pad[bi], axis=-1)  # (V, K)
         inl = (resid < inlier_m) & valid[bi]
         n_in = inl.sum(axis=1)
         cost = np.where(inl, resid, 0.0).sum(axis=1)
-        # Per candidate, the hypothesis with the most inliers, then the smallest residual sum.
         order = np.lexsort((cost, -n_in, bi))
         first = order[np.r_[True, bi[order][1:] != bi[order][:-1]]]
         winners = bi[first]
@@ -189,6 +211,67 @@ def _ransac_group(
         best_in[sel] = inl[better]
 
     return [RansacResult(best_tf[row], best_in[row, : cnt[row]].copy()) for row in range(bsz)]
+
+
+def compatible_rigid_batch(
+    src: list[np.ndarray],
+    dst: list[np.ndarray],
+    edge_ratio: float = 0.8,
+    tolerance_m: float = 1.0,
+    inlier_m: float = 1.0,
+    max_edges: int = 16,
+    max_models: int = 32,
+    refinements: int = 2,
+) -> list[RansacResult]:
+    """Best rigid model per correspondence set, from triangles of mutually compatible matches.
+
+    Where most matches are wrong (each object matched to several look-alikes), random samples almost
+    never hit three right ones, but the right ones are easy to find together: two matches are
+    compatible when the distance between their two objects is the same in both submaps (within
+    ``tolerance_m`` and ``edge_ratio``, the RANSAC edge check), and the right matches are all
+    compatible with each other. Every compatible pair (edge) gets a support, the number of matches
+    compatible with both of its ends; the ``max_edges`` best-supported edges of each set are closed
+    into triangles with each match compatible with both ends, the ``max_models`` triangles with the
+    most matches compatible with all three corners are solved, and the best model is chosen and
+    refined as in ``ransac_rigid_batch``. Deterministic: no sampling, ties broken by index."""
+    if len(src) != len(dst):
+        raise ValueError("src and dst must hold the same number of correspondence sets")
+    counts = np.array([len(s) for s in src], dtype=np.int64)
+    results = [RansacResult(np.eye(4), np.zeros(int(c), dtype=bool)) for c in counts]
+    members = np.flatnonzero(counts >= 3)
+    if members.size == 0:
+        return results
+    cnt = counts[members]
+    s_pad, d_pad, valid = _padded([src[b] for b in members], [dst[b] for b in members], cnt)
+    ds, dd = _distances(s_pad), _distances(d_pad)
+    lo, hi = np.minimum(ds, dd), np.maximum(ds, dd)
+    pair_ok = valid[:, :, None] & valid[:, None, :]
+    compatible = pair_ok & (lo > 0) & (lo >= edge_ratio * hi) & (hi - lo <= tolerance_m)
+    eb, ei, ej = np.nonzero(np.triu(compatible, k=1))  # edges, i < j
+    if eb.size == 0:
+        return results
+    # Support of edge (i, j): the matches compatible with both ends, one batched product for all.
+    as_float = compatible.astype(np.float32)
+    support = (as_float @ as_float)[eb, ei, ej]
+    order = np.lexsort((ej, ei, -support, eb))  # per set, best-supported edges first
+    rank = np.arange(order.size) - np.searchsorted(eb[order], eb[order])
+    top = order[rank < max_edges]
+    both = compatible[eb[top], ei[top]] & compatible[eb[top], ej[top]]  # (top edges, K)
+    # Triangles (edge, third match); the third is never an end (a match is not compatible with itself).
+    te, tk = np.nonzero(both)
+    edge = top[te]
+    tb = eb[edge]
+    corners = np.stack([ei[edge], ej[edge], tk], axis=1)
+    tri_support = (both[te] & compatible[tb, tk]).sum(axis=1)
+    order = np.lexsort((corners[:, 2], corners[:, 1], corners[:, 0], -tri_support, tb))
+    rank = np.arange(order.size) - np.searchsorted(tb[order], tb[order])
+    chosen = order[rank < max_models]
+    solved = _best_models(
+        s_pad, d_pad, valid, cnt, tb[chosen], corners[chosen], inlier_m, refinements
+    )
+    for b, r in zip(members, solved, strict=True):
+        results[b] = r
+    return results
 
 
 def ransac_rigid(

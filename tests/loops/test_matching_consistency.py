@@ -1,7 +1,7 @@
 import numpy as np
 
 from regrace_slam.loops.consistency import consistency_score
-from regrace_slam.loops.matching import mutual_nearest_neighbours
+from regrace_slam.loops.matching import mutual_nearest_neighbours, nearest_matches
 
 
 def test_mutual_nearest_neighbours_keeps_only_mutual_pairs():
@@ -45,3 +45,26 @@ def test_consistency_score_of_a_rigid_copy_counts_every_pair():
     q = rng.uniform(-20, 20, (10, 3))
     assert np.isclose(consistency_score(q, q + 5.0, 1.0), 45.0)
     assert consistency_score(q[:1], q[:1], 1.0) == 0.0
+
+
+def test_nearest_matches_take_k_of_the_same_class_both_ways():
+    rng = np.random.default_rng(0)
+    fa = rng.normal(size=(6, 8))
+    fb = np.concatenate([fa + rng.normal(scale=0.01, size=fa.shape), rng.normal(size=(3, 8))])
+    la = np.array([1, 1, 2, 2, 3, 3])
+    lb = np.r_[la, [1, 2, 3]]
+    pairs = nearest_matches(fa, fb, 2, la, lb)
+    assert len(np.unique(pairs, axis=0)) == len(pairs), "no pair twice"
+    assert (la[pairs[:, 0]] == lb[pairs[:, 1]]).all(), "never across classes"
+    assert {(i, i) for i in range(6)} <= set(map(tuple, pairs)), "the true match is always kept"
+    d = ((fa[:, None] - fb[None]) ** 2).sum(-1)
+    d[la[:, None] != lb[None, :]] = np.inf
+    for i in range(6):  # the two nearest of each a-object (both of its class) are in
+        for j in np.argsort(d[i])[:2]:
+            assert (i, j) in set(map(tuple, pairs))
+    for j in range(9):  # and the two nearest of each b-object
+        for i in np.argsort(d[:, j])[:2]:
+            assert (i, j) in set(map(tuple, pairs))
+    unlabeled = nearest_matches(fa, fb, 1)
+    assert len(unlabeled) >= 6
+    assert nearest_matches(fa[:0], fb, 2).shape == (0, 2)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from regrace_slam.loops.ransac import kabsch, ransac_rigid, ransac_rigid_batch
+from regrace_slam.loops.ransac import compatible_rigid_batch, kabsch, ransac_rigid, ransac_rigid_batch
 
 
 def random_transform(rng: np.random.Generator) -> np.ndarray:
@@ -107,3 +107,39 @@ def test_a_small_set_does_not_change_the_others_in_its_batch():
     np.testing.assert_array_equal(batch[1].transform, alone.transform)
     np.testing.assert_array_equal(batch[1].inliers, alone.inliers)
     np.testing.assert_allclose(batch[0].transform, truth, atol=1e-6)  # three matches: solved exactly
+
+
+def _many_wrong_matches(rng: np.random.Generator, n_objects: int, k: int):
+    """Each of ``n_objects`` matched to itself and to k - 1 random wrong objects: 1/k right."""
+    truth = random_transform(rng)
+    src_obj = np.c_[rng.uniform(-40, 40, (n_objects, 2)), rng.uniform(0, 6, n_objects)]
+    dst_obj = apply(truth, src_obj) + rng.normal(scale=0.05, size=(n_objects, 3))
+    pairs = [(i, i) for i in range(n_objects)]
+    for i in range(n_objects):
+        wrong = rng.choice(np.delete(np.arange(n_objects), i), k - 1, replace=False)
+        pairs += [(i, int(j)) for j in wrong]
+    pairs = np.array(pairs)[rng.permutation(len(pairs))]
+    return truth, src_obj[pairs[:, 1]], dst_obj[pairs[:, 0]], pairs[:, 0] == pairs[:, 1]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compatible_search_finds_the_transform_among_ninety_percent_wrong_matches(seed):
+    rng = np.random.default_rng(300 + seed)
+    truth, src, dst, right = _many_wrong_matches(rng, 20, 10)
+    res = compatible_rigid_batch([src], [dst])[0]
+    np.testing.assert_allclose(res.transform, truth, atol=0.1)
+    assert res.inliers[right].all(), "every right match is an inlier"
+    assert res.inliers[~right].sum() <= 2, "a wrong match is an inlier only if it falls within 1 m"
+
+
+def test_compatible_search_is_deterministic_and_handles_small_sets():
+    rng = np.random.default_rng(7)
+    truth, src, dst, _ = _many_wrong_matches(rng, 12, 3)
+    a, b, small, empty = compatible_rigid_batch([src, src, src[:2], src[:0]], [dst, dst, dst[:2], dst[:0]])
+    np.testing.assert_array_equal(a.transform, b.transform)
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+    np.testing.assert_array_equal(small.transform, np.eye(4))
+    assert small.inliers.shape == (2,) and not small.inliers.any()
+    assert empty.inliers.shape == (0,)
+    alone = compatible_rigid_batch([src], [dst])[0]
+    np.testing.assert_array_equal(alone.inliers, a.inliers)
