@@ -109,6 +109,10 @@ class TrainingConfig(Section):
     validation_batch_submaps: int = Field(16, ge=1)
 
 
+# Default revisit thresholds on the consistency score, per matching (LoopConfig.threshold = None).
+REVISIT_THRESHOLD = {"mutual": 5.0, "nearest": 50.0}
+
+
 class LoopConfig(Section):
     time_exclusion_s: float = Field(30.0, ge=0)
     top_k: int = Field(20, ge=1)
@@ -126,8 +130,20 @@ class LoopConfig(Section):
     edge_ratio: float = Field(0.8, gt=0, le=1)
     inlier_m: float = Field(1.0, gt=0)
     consistency_tolerance_m: float = Field(1.0, gt=0, description="d_t of the consistency score")
-    threshold: float = Field(5.0, ge=0, description="a revisit if the consistency score exceeds this")
+    threshold: float | None = Field(
+        None,
+        ge=0,
+        description="a revisit if the consistency score exceeds this; None: the matching's own "
+        "(mutual 5, nearest 50: its right matches give several times more consistent pairs)",
+    )
     seed: int = 0
+
+    @property
+    def revisit_threshold(self) -> float:
+        """The consistency score a revisit must exceed."""
+        if self.threshold is not None:
+            return self.threshold
+        return REVISIT_THRESHOLD[self.matching]
 
 
 class RegistrationConfig(Section):

@@ -155,7 +155,7 @@ class LoopDetector:
             descriptor.submap_id,
             b.candidate_id,
             b.score,
-            b.score > self.cfg.threshold,
+            b.score > self.cfg.revisit_threshold,
             b.transform,
             b.inlier_pairs,
             b.descriptor_distance,

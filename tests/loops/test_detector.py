@@ -18,7 +18,9 @@ def town():
     driven the other way, with a global descriptor too noisy to rank it first."""
     rng = np.random.default_rng(42)
     world = make_world(rng)
-    detector = LoopDetector(LoopConfig(top_k=20))
+    # Few objects per submap here (the true revisit scores ~35, wrong ones under 3): a threshold
+    # sized for this world, not the default one sized for full town submaps.
+    detector = LoopDetector(LoopConfig(top_k=20, threshold=10.0))
     positions = [(30 + 6 * i, 40.0) for i in range(12)] + [(100.0, 50 + 5 * i) for i in range(12)]
     poses = {}
     for sid, (x, y) in enumerate(positions):
@@ -47,7 +49,7 @@ def test_consistency_is_higher_for_the_true_revisit_than_for_any_wrong_candidate
     true_score = scored[true_id].score
     wrong = [c.score for cid, c in scored.items() if cid != true_id]
     assert true_score > 3 * max(wrong)
-    assert true_score > detector.cfg.threshold >= max(wrong)
+    assert true_score > detector.cfg.revisit_threshold >= max(wrong)
 
 
 def test_detect_returns_the_revisit_with_its_transform_and_inliers(town):
@@ -71,7 +73,7 @@ def test_unvisited_place_is_not_a_revisit(town):
     objects, desc = observe(world, pose(0.3, 180.0, 180.0), rng, 200)
     det = detector.detect(desc, objects, timestamp=1000.0)
     assert not det.is_revisit
-    assert det.score <= detector.cfg.threshold
+    assert det.score <= detector.cfg.revisit_threshold
 
 
 def test_empty_database_and_mismatched_features():
