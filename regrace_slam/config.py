@@ -110,7 +110,7 @@ class TrainingConfig(Section):
 
 
 # Default revisit thresholds on the consistency score, per matching (LoopConfig.threshold = None).
-REVISIT_THRESHOLD = {"mutual": 5.0, "nearest": 50.0}
+REVISIT_THRESHOLD = {"mutual": 5.0, "nearest": 40.0}
 
 
 class LoopConfig(Section):
@@ -121,7 +121,7 @@ class LoopConfig(Section):
         description="object matches: each object's match_k nearest of its class both ways (nearest), "
         "or the reference's mutual nearest neighbours, found by random RANSAC samples (mutual)",
     )
-    match_k: int = Field(3, ge=1, description="neighbours per object for matching: nearest")
+    match_k: int = Field(2, ge=1, description="neighbours per object for matching: nearest")
     max_edges: int = Field(16, ge=1, description="nearest: best-supported compatible pairs made triangles")
     max_triangles: int = Field(32, ge=1, description="nearest: best-supported triangles solved per candidate")
     ransac_iterations: int = Field(1000, ge=1, description="samples drawn per candidate")
@@ -134,7 +134,7 @@ class LoopConfig(Section):
         None,
         ge=0,
         description="a revisit if the consistency score exceeds this; None: the matching's own "
-        "(mutual 5, nearest 50: its right matches give several times more consistent pairs)",
+        "(mutual 5, nearest 40: its right matches give several times more consistent pairs)",
     )
     seed: int = 0
 

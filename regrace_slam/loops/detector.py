@@ -9,9 +9,9 @@ Matching (``LoopConfig.matching``): the reference's mutual nearest neighbours wi
 samples, or, the default, each object's k nearest objects of its class in both directions with the
 compatibility-guided model search. Measured on a held-out simulated town (DESIGN.md section 5
 protocols): mutual matches hold the right counterpart for 1-2 objects of a revisit on average and
-RANSAC then registers 16-19 % of the pairs within 20 m; the k = 3 matches hold it for ~9 objects,
-and the guided search registers 97 % and raises the consistency variant's F1max at 3 m from 0.77
-to 0.88 (README, "Loop closure").
+RANSAC then registers 16-19 % of the pairs within 20 m; the k = 2 matches hold it for ~8 objects,
+and the guided search registers ~94 % and raises the consistency variant's F1max at 3 m from 0.77
+to 0.89 (README, "Loop closure: object matching").
 """
 
 from __future__ import annotations
