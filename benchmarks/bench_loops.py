@@ -69,7 +69,7 @@ def main() -> None:
     print(
         f"queries {args.queries}, objects per submap {np.mean([len(q[1]) for q in queries]):.1f}, "
         f"candidates {LoopConfig().top_k}; machine: {os.cpu_count()} CPUs, load average "
-        f"{os.getloadavg()[0]:.2f} (wall times include waiting for a CPU; CPU times: this process, all threads)"
+        f"{os.getloadavg()[0]:.2f} (wall includes waiting for a CPU; CPU: this process, all threads)"
     )
     print("median per query, ms              wall     CPU   (re-ranking + registration)")
     for name, detector in detectors.items():
