@@ -48,6 +48,11 @@ class SubmapConfig(Section):
         10.0, ge=0, description="distance between the first scans of consecutive submaps; 0: one per scan"
     )
     max_scans: int = Field(400, ge=1, description="a window also closes after this many scans (a parked car)")
+    deskew: bool = Field(
+        True,
+        description="undo each scan's motion distortion (constant velocity between consecutive poses) "
+        "before fusing it; off for sensors that deliver motion-compensated scans",
+    )
 
 
 class ObjectConfig(Section):

@@ -23,7 +23,7 @@ import numpy as np
 
 from regrace_slam.config import Config
 from regrace_slam.io.kitti import Frame
-from regrace_slam.submaps import PendingSubmap, ScanStore, WindowTracker, buffer_scan
+from regrace_slam.submaps import PendingSubmap, ScanStore, SweepMotion, WindowTracker, buffer_scan
 
 QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each): lets odometry run two windows ahead
 
@@ -106,6 +106,7 @@ class Frontend:
         ctx = mp.get_context(_start_method())
         self._queue = ctx.Queue(maxsize=QUEUE_SCANS)
         self._store = ScanStore(cfg.submaps.voxel_m)
+        self._motion = SweepMotion(cfg.submaps.deskew)
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
         self._process = ctx.Process(
@@ -143,7 +144,10 @@ class Frontend:
             if kind == "scan":
                 i, frame, pose, closed, keep_from = payload
                 t0 = time.perf_counter()
-                scan = buffer_scan(frame, pose, self._store.voxel_m) if frame is not None else None
+                scan = None
+                if frame is not None:
+                    motion = self._motion.step(i, pose)
+                    scan = buffer_scan(frame, pose, self._store.voxel_m, motion)
                 self._buffer_seconds += time.perf_counter() - t0
                 yield from self._store.receive(i, scan, closed, keep_from)
             elif kind == "done":

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from regrace_slam.config import SubmapConfig
+from regrace_slam.geometry import deskew_points
 from regrace_slam.io.kitti import Frame
 from regrace_slam.semantics import NUM_CLASSES, index_to_raw, raw_to_index
 
@@ -176,10 +177,31 @@ class BufferedScan:
     timestamp: float
 
 
-def buffer_scan(frame: Frame, pose: np.ndarray, voxel_m: float) -> BufferedScan:
+def buffer_scan(
+    frame: Frame, pose: np.ndarray, voxel_m: float, motion: np.ndarray | None = None
+) -> BufferedScan:
+    """A scan aggregated into voxels of its own frame; with ``motion`` (the sensor's motion over the
+    sweep, inv(T_prev) @ T_scan), deskewed first (``geometry.deskew_points``)."""
     classes = None if frame.semantic is None else raw_to_index(frame.semantic)
-    cells = aggregate(*frame_votes(frame.points, classes, frame.probabilities), voxel_m)
+    points = frame.points if motion is None else deskew_points(frame.points, motion)
+    cells = aggregate(*frame_votes(points, classes, frame.probabilities), voxel_m)
     return BufferedScan(cells, np.asarray(pose, float), frame.timestamp)
+
+
+class SweepMotion:
+    """The motion to deskew each scan of a stream with: inv(T_prev) @ T_scan between consecutive
+    scans (constant velocity), None for a scan without its predecessor or with deskewing off."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self._last: tuple[int, np.ndarray] | None = None
+
+    def step(self, index: int, pose: np.ndarray) -> np.ndarray | None:
+        pose = np.asarray(pose, dtype=np.float64)
+        last, self._last = self._last, (index, pose)
+        if not self.enabled or last is None or last[0] != index - 1:
+            return None
+        return np.linalg.inv(last[1]) @ pose
 
 
 @dataclass
@@ -290,6 +312,7 @@ class SubmapBuilder:
         self.cfg = cfg
         self._tracker = WindowTracker(cfg)
         self._store = ScanStore(cfg.voxel_m)
+        self._motion = SweepMotion(cfg.deskew)
 
     def add(self, frame: Frame, pose: np.ndarray) -> list[Submap]:
         """Buffer one scan (its pose T_world_scan); return the submaps this scan closed."""
@@ -297,7 +320,7 @@ class SubmapBuilder:
 
     def add_pending(self, frame: Frame, pose: np.ndarray) -> list[PendingSubmap]:
         """Like ``add``, but the closed windows are returned unfused, to be built elsewhere."""
-        scan = buffer_scan(frame, pose, self.cfg.voxel_m)
+        scan = buffer_scan(frame, pose, self.cfg.voxel_m, self._motion.step(frame.index, pose))
         closed, keep_from = self._tracker.step(frame.index, scan.pose[:3, 3])
         return self._store.receive(frame.index, scan, closed, keep_from)
 
@@ -367,12 +390,18 @@ def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[BufferedScan], 
 
 
 def submap_from_frames(
-    frames: list[Frame], poses: list[np.ndarray] | np.ndarray, voxel_m: float = 0.1, submap_id: int = 0
+    frames: list[Frame],
+    poses: list[np.ndarray] | np.ndarray,
+    voxel_m: float = 0.1,
+    submap_id: int = 0,
+    deskew: bool = False,
 ) -> Submap:
-    """A submap from an explicit list of consecutive scans and their poses (T_world_scan)."""
+    """A submap from an explicit list of consecutive scans and their poses (T_world_scan); with
+    ``deskew``, every scan but the first is deskewed with the motion from its predecessor."""
     if not frames:
         raise ValueError("a submap needs at least one scan")
-    scans = [buffer_scan(f, p, voxel_m) for f, p in zip(frames, poses)]
+    motion = SweepMotion(deskew)
+    scans = [buffer_scan(f, p, voxel_m, motion.step(f.index, p)) for f, p in zip(frames, poses)]
     return fuse_scans(submap_id, np.array([f.index for f in frames]), scans, voxel_m)
 
 

@@ -123,3 +123,21 @@ def test_aggregation_matches_a_plain_group_by(spread_m):
     np.testing.assert_allclose(probs, ref_probs, atol=1e-6)
     key, perm = _sorted_keys(points.astype(np.float32).T, classes, 0.5)
     assert np.all(np.diff(key) >= 0) and np.array_equal(np.sort(perm), np.arange(n))
+
+
+def test_sweep_motion_is_the_step_from_the_previous_scan_only():
+    from regrace_slam.submaps import SweepMotion
+
+    def at(x: float, yaw: float) -> np.ndarray:
+        t = np.eye(4)
+        t[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        t[0, 3] = x
+        return t
+
+    m = SweepMotion()
+    assert m.step(0, at(0.0, 0.0)) is None, "the first scan has no predecessor"
+    np.testing.assert_allclose(m.step(1, at(1.0, 0.1)), np.linalg.inv(at(0.0, 0.0)) @ at(1.0, 0.1))
+    assert m.step(3, at(3.0, 0.3)) is None, "a gap in the scan indices: no constant velocity to use"
+    off = SweepMotion(enabled=False)
+    off.step(0, at(0.0, 0.0))
+    assert off.step(1, at(1.0, 0.0)) is None
