@@ -141,6 +141,13 @@ class LoopConfig(Section):
         description="a revisit if the consistency score exceeds this; None: the matching's own "
         "(mutual 5, nearest 40: its right matches give several times more consistent pairs)",
     )
+    nearest_within: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="of the candidates scoring at least this fraction of the best score, the one the "
+        "model places nearest wins; 1: the highest score alone (the reference's rule)",
+    )
     seed: int = 0
 
     @property

@@ -22,7 +22,7 @@ from regrace_slam.evaluation.registration_eval import (
     summarize_registration,
 )
 from regrace_slam.loops.database import Retrieval
-from regrace_slam.loops.detector import LoopDetector
+from regrace_slam.loops.detector import LoopDetector, rank_candidates
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.registration import register_objects
@@ -165,10 +165,9 @@ def evaluate_place_recognition_run(
         t0 = time.perf_counter()
         scored = detector.rerank(_by_row(subs.descriptors[q], q), _by_row(subs.objects[q], q), r)
         spent += time.perf_counter() - t0
-        scores = np.array([c.score for c in scored])
-        order = np.argsort(-scores, kind="stable")  # ties keep the retrieval order
+        order = rank_candidates(scored, cfg.loops.nearest_within)
         con_rank[row, : len(r)] = r.ids[order]
-        con_score[row] = scores[order[0]]
+        con_score[row] = scored[int(order[0])].score
         if progress:
             progress(1)
     q_idx = np.asarray(queries, dtype=np.int64)

@@ -55,9 +55,28 @@ class LoopDetection:
     descriptor_distance: float
     candidates: list[CandidateScore] = field(default_factory=list)  # in retrieval order
 
+    order: list[int] = field(default_factory=list)  # candidate positions, best first
+
     def ranked(self) -> list[CandidateScore]:
-        """Candidates by decreasing consistency score (ties: nearer descriptor first)."""
-        return sorted(self.candidates, key=lambda c: -c.score)
+        """Candidates in the detector's order (``rank_candidates``)."""
+        return [self.candidates[i] for i in self.order]
+
+
+def rank_candidates(scored: list[CandidateScore], nearest_within: float) -> np.ndarray:
+    """Positions of ``scored``, best first.
+
+    Consecutive submaps of a revisited street all match, with similar scores that grow with overlap
+    only slowly; the paper's rule (highest score) then often picks one 3-6 m away. Here the
+    candidates scoring at least ``nearest_within`` times the best come first, nearest first (the
+    length of their model's translation: the estimated distance between the two submaps), then the
+    rest by score; ties keep the retrieval order. ``nearest_within`` 1 is the paper's rule."""
+    n = len(scored)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    score = np.array([c.score for c in scored])
+    distance = np.array([np.linalg.norm(c.transform[:3, 3]) for c in scored])
+    strong = (score > 0) & (score >= nearest_within * score.max())
+    return np.lexsort((np.arange(n), -score, np.where(strong, distance, np.inf), ~strong))
 
 
 @dataclass
@@ -149,8 +168,8 @@ class LoopDetector:
                 descriptor.submap_id, -1, 0.0, False, np.eye(4), np.zeros((0, 2), np.int64), np.inf, []
             )
         scored = self.rerank(descriptor, objects, retrieval)
-        best = max(range(len(scored)), key=lambda i: (scored[i].score, -i))
-        b = scored[best]
+        order = rank_candidates(scored, self.cfg.nearest_within)
+        b = scored[int(order[0])]
         return LoopDetection(
             descriptor.submap_id,
             b.candidate_id,
@@ -160,6 +179,7 @@ class LoopDetector:
             b.inlier_pairs,
             b.descriptor_distance,
             scored,
+            [int(i) for i in order],
         )
 
 

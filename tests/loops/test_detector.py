@@ -89,3 +89,19 @@ def test_empty_database_and_mismatched_features():
     desc.object_features = desc.object_features[:-1]
     with pytest.raises(ValueError, match="object features"):
         detector.add(desc, objects, 0.0)
+
+
+def test_nearest_of_the_strong_candidates_wins():
+    from regrace_slam.loops.detector import CandidateScore, rank_candidates
+
+    def cand(cid: int, score: float, distance: float) -> CandidateScore:
+        t = np.eye(4)
+        t[:3, 3] = [distance, 0.0, 0.0]
+        return CandidateScore(cid, 0.0, score, t, np.zeros((0, 2), np.int64), 0)
+
+    scored = [cand(0, 100.0, 5.0), cand(1, 60.0, 1.0), cand(2, 30.0, 0.5), cand(3, 0.0, 0.0)]
+    # 100 and 60 are within half of the best: the nearer (1 m) first; the rest by score.
+    assert rank_candidates(scored, 0.5).tolist() == [1, 0, 2, 3]
+    assert rank_candidates(scored, 1.0).tolist() == [0, 1, 2, 3], "1: the highest score alone"
+    assert rank_candidates(scored, 0.0).tolist() == [2, 1, 0, 3], "a candidate without a model never wins"
+    assert rank_candidates([], 0.5).size == 0
