@@ -2,8 +2,9 @@
 
 The descriptor alone confuses look-alike places; the objects' layout does not. Each of the top-k
 candidates gets object matches, a rigid model over the matched centres and the consistency score C
-over the model's inliers (each object counted once); the candidate with the highest C wins, and it
-is a revisit if C exceeds the configured threshold. All candidates of a query are solved in one batch.
+over the model's inliers (each object counted once); the best candidate (``rank_candidates``) wins,
+and it is a revisit if its C exceeds the configured threshold. All candidates of a query are solved
+in one batch.
 
 Matching (``LoopConfig.matching``): the reference's mutual nearest neighbours with random RANSAC
 samples, or, the default, each object's k nearest objects of its class in both directions with the
@@ -54,8 +55,7 @@ class LoopDetection:
     inlier_pairs: np.ndarray  # (I, 2) int64
     descriptor_distance: float
     candidates: list[CandidateScore] = field(default_factory=list)  # in retrieval order
-
-    order: list[int] = field(default_factory=list)  # candidate positions, best first
+    order: list[int] = field(default_factory=list)  # positions in ``candidates``, best first
 
     def ranked(self) -> list[CandidateScore]:
         """Candidates in the detector's order (``rank_candidates``)."""

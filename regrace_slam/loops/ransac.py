@@ -98,15 +98,7 @@ def ransac_rigid_batch(
     ``refinements`` times. Sets with fewer than ``sample_size`` (but at least 3) matches use samples
     of all their matches. Seeded: the same input gives the same answer.
     """
-    if len(src) != len(dst):
-        raise ValueError("src and dst must hold the same number of correspondence sets")
-    counts = np.array([len(s) for s in src], dtype=np.int64)
-    for s, d in zip(src, dst, strict=True):
-        if len(s) != len(d):
-            raise ValueError("each src set must have as many points as its dst set")
-    results: list[RansacResult] = [
-        RansacResult(np.eye(4), np.zeros(int(c), dtype=bool)) for c in counts
-    ]  # stays for sets of fewer than 3 matches: they cannot fix a rigid transform
+    counts, results = _no_models(src, dst)
     groups = [(np.flatnonzero(counts >= sample_size), sample_size)]
     groups += [(np.flatnonzero(counts == k), k) for k in range(3, sample_size)]
     for members, size in groups:
@@ -126,6 +118,18 @@ def ransac_rigid_batch(
             for b, r in zip(members, solved, strict=True):
                 results[b] = r
     return results
+
+
+def _no_models(src: list[np.ndarray], dst: list[np.ndarray]) -> tuple[np.ndarray, list[RansacResult]]:
+    """Checked set sizes, and one identity result without inliers per set: what sets of fewer than
+    3 matches keep, as they cannot fix a rigid transform."""
+    if len(src) != len(dst):
+        raise ValueError("src and dst must hold the same number of correspondence sets")
+    counts = np.array([len(s) for s in src], dtype=np.int64)
+    for s, d in zip(src, dst, strict=True):
+        if len(s) != len(d):
+            raise ValueError("each src set must have as many points as its dst set")
+    return counts, [RansacResult(np.eye(4), np.zeros(int(c), dtype=bool)) for c in counts]
 
 
 def _padded(src: list[np.ndarray], dst: list[np.ndarray], cnt: np.ndarray):
@@ -234,10 +238,7 @@ def compatible_rigid_batch(
     into triangles with each match compatible with both ends, the ``max_models`` triangles with the
     most matches compatible with all three corners are solved, and the best model is chosen and
     refined as in ``ransac_rigid_batch``. Deterministic: no sampling, ties broken by index."""
-    if len(src) != len(dst):
-        raise ValueError("src and dst must hold the same number of correspondence sets")
-    counts = np.array([len(s) for s in src], dtype=np.int64)
-    results = [RansacResult(np.eye(4), np.zeros(int(c), dtype=bool)) for c in counts]
+    counts, results = _no_models(src, dst)
     members = np.flatnonzero(counts >= 3)
     if members.size == 0:
         return results
@@ -266,9 +267,7 @@ def compatible_rigid_batch(
     order = np.lexsort((corners[:, 2], corners[:, 1], corners[:, 0], -tri_support, tb))
     rank = np.arange(order.size) - np.searchsorted(tb[order], tb[order])
     chosen = order[rank < max_models]
-    solved = _best_models(
-        s_pad, d_pad, valid, cnt, tb[chosen], corners[chosen], inlier_m, refinements
-    )
+    solved = _best_models(s_pad, d_pad, valid, cnt, tb[chosen], corners[chosen], inlier_m, refinements)
     for b, r in zip(members, solved, strict=True):
         results[b] = r
     return results
