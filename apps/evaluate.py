@@ -70,8 +70,9 @@ def _prepare(
         )
     describer = Describer(load_model(cfg.model))
     task = progress.add_task("submaps", total=len(sequence))
-    from regrace_slam.runtime import limited_threads
+    from regrace_slam.runtime import limited_threads, reuse_freed_memory
 
+    reuse_freed_memory()
     with limited_threads(1):
         subs = build_evaluation_submaps(
             sequence, cfg, describer, stride_m, progress=lambda n: progress.advance(task, n)

@@ -24,7 +24,7 @@ from regrace_slam.model.weights import load_model  # noqa: E402
 from regrace_slam.objects.extractor import extract_objects, extract_objects_labelfree  # noqa: E402
 from regrace_slam.odometry import KissOdometry  # noqa: E402
 from regrace_slam.pipeline import SlamPipeline  # noqa: E402
-from regrace_slam.runtime import limited_threads  # noqa: E402
+from regrace_slam.runtime import limited_threads, reuse_freed_memory  # noqa: E402
 from regrace_slam.submaps import SubmapBuilder  # noqa: E402
 
 SENSOR_HZ = 10.0
@@ -112,6 +112,7 @@ def main() -> None:
     ap.add_argument("--scans", type=int, default=400)
     ap.add_argument("--skip-stages", action="store_true", help="only the end-to-end run")
     args = ap.parse_args()
+    reuse_freed_memory()  # as SlamPipeline.run does
     if not args.skip_stages:
         stage_times(args.sequence, args.scans)
     end_to_end(args.sequence, args.scans)

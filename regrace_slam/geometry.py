@@ -42,23 +42,18 @@ def deskew_points(points: np.ndarray, motion: np.ndarray) -> np.ndarray:
     tau = sweep_offsets(p).astype(np.float32)
     speed = float(np.linalg.norm(omega))
     if speed < 1e-9:
-        return p + tau[:, None] * v.astype(np.float32)
+        return p + np.outer(tau, v.astype(np.float32))
     k = omega / speed
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])  # K p = k x p
     theta = tau * np.float32(speed)  # rotation angle of each point
-    cos, sin = np.cos(theta), np.sin(theta)
-    one_minus_cos = 1.0 - cos
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    along = x * k[0] + y * k[1] + z * k[2]  # k . p
-    # Translation tau * V(theta) v, V the SE(3) left Jacobian: v + (1-cos)/theta k x v
-    # + (theta-sin)/theta k x (k x v), all per point through three scalars.
-    kv, kkv = np.cross(k, v), np.cross(k, np.cross(k, v))
-    a = one_minus_cos / speed  # (1 - cos) / theta * tau
-    b = tau - sin / np.float32(speed)  # (theta - sin) / theta * tau
-    out = np.empty_like(p)
-    # Rodrigues: p cos + (k x p) sin + k (k . p)(1 - cos), axis by axis.
-    out[:, 0] = x * cos + (k[1] * z - k[2] * y) * sin + k[0] * along * one_minus_cos
-    out[:, 1] = y * cos + (k[2] * x - k[0] * z) * sin + k[1] * along * one_minus_cos
-    out[:, 2] = z * cos + (k[0] * y - k[1] * x) * sin + k[2] * along * one_minus_cos
-    out += tau[:, None] * v.astype(np.float32) + a[:, None] * kv.astype(np.float32)
-    out += b[:, None] * kkv.astype(np.float32)
-    return out
+    sin, one_minus_cos = np.sin(theta), 1.0 - np.cos(theta)
+    # Axis-major (3, N) throughout: numpy broadcasts and multiplies it several times faster.
+    pt = np.ascontiguousarray(p.T)
+    # Rodrigues per point: R(theta) p = p + sin K p + (1 - cos) K^2 p.
+    out = pt + sin * (K.astype(np.float32) @ pt)
+    out += one_minus_cos * ((K @ K).astype(np.float32) @ pt)
+    # Translation tau V(theta) v, V the SE(3) left Jacobian:
+    # tau v + (1 - cos) / speed K v + (tau - sin / speed) K^2 v.
+    basis = np.stack([v, K @ v, K @ K @ v], axis=1).astype(np.float32)
+    out += basis @ np.stack([tau, one_minus_cos / np.float32(speed), tau - sin / np.float32(speed)])
+    return out.T

@@ -27,7 +27,7 @@ from regrace_slam.model.weights import load_model
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.odometry import OdometryCache, odometry_fingerprint
 from regrace_slam.registration import register_objects
-from regrace_slam.runtime import limited_threads
+from regrace_slam.runtime import limited_threads, reuse_freed_memory
 from regrace_slam.submap_cache import SubmapCache, submap_fingerprint
 from regrace_slam.submaps import PendingSubmap
 
@@ -142,6 +142,7 @@ class SlamPipeline:
 
     def run(self, sequence, max_scans: int | None = None) -> SlamResult:
         """Run SLAM over the first ``max_scans`` scans (all by default) of a sequence or folder."""
+        reuse_freed_memory()  # before the front-end process forks, which inherits it
         with limited_threads(1):
             return self._run(sequence, max_scans)
 

@@ -1,4 +1,4 @@
-"""Thread-pool limits for the numeric libraries.
+"""Process settings for the numeric work: thread-pool limits and the allocator.
 
 On a small, busy machine the thread pools of torch and OpenBLAS run many times slower than one
 thread (measured here: farthest point sampling 25x, a submap fusion 3x); the pipeline's own stage
@@ -7,7 +7,32 @@ threads are the parallelism."""
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import sys
 from collections.abc import Iterator
+
+_M_TRIM_THRESHOLD = -1  # glibc mallopt parameters (malloc.h)
+_M_MMAP_THRESHOLD = -3
+
+
+def reuse_freed_memory() -> bool:
+    """Let glibc keep freed memory for the next allocation instead of returning it to the kernel.
+
+    Every stage makes short-lived arrays of a scan's size (1-10 MB). By default glibc maps each
+    afresh and unmaps it when freed, so each use page-faults it in again: deskewing a scan ran 2x
+    slower for it, voxel aggregation 1.4x. Memory freed stays with the process (its peak RSS is
+    unchanged). Returns False where the C library is not glibc (nothing changed)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest allowed value on 64-bit
+    ok &= mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+    return bool(ok)
 
 
 @contextlib.contextmanager

@@ -128,17 +128,21 @@ def aggregate(xyz: np.ndarray, classes: np.ndarray, weights: np.ndarray, voxel: 
     if not np.isfinite(xyz).all():
         raise ValueError("non-finite point coordinates")
     key, order = _sorted_keys(xyz, classes, voxel)
-    starts = np.flatnonzero(_run_starts(key))
-    w = np.asarray(weights, np.float32)[order]
-    total = np.add.reduceat(w, starts)
-    means = np.empty((3, len(starts)), dtype=np.float32)
+    run_starts = _run_starts(key)
+    group_key = key[run_starts]
+    # Each point's cell, in input order: sums by bincount need no gathered copy of the points.
+    cell_of = np.empty(n, dtype=np.intp)
+    cell_of[order] = np.cumsum(run_starts) - 1
+    w = np.asarray(weights, np.float32)
+    m = len(group_key)
+    total = np.bincount(cell_of, weights=w, minlength=m)
+    means = np.empty((3, m), dtype=np.float32)
     for j in range(3):
-        means[j] = np.add.reduceat(xyz[j][order] * w, starts) / total
-    group_key = key[starts]
+        means[j] = np.bincount(cell_of, weights=xyz[j] * w, minlength=m) / total
     return ClassCells(
         means,
         (group_key & ((1 << CLASS_BITS) - 1)).astype(np.uint8),
-        total,
+        total.astype(np.float32),
         np.cumsum(_run_starts(group_key >> CLASS_BITS)) - 1,
     )
 
