@@ -92,7 +92,8 @@ def object_normals(
     # Objects sit 5 radii apart: within-object distances are <= 2 radii, cross-object ones >= 3.
     shift = np.zeros((centres.shape[0], 3))
     shift[:, 0] = np.arange(centres.shape[0]) * 5.0 * radius
-    tree = cKDTree(local_points + shift[point_object])
+    # Built once for a few thousand queries: the unbalanced tree builds 2x faster, queries as fast.
+    tree = cKDTree(local_points + shift[point_object], balanced_tree=False, compact_nodes=False)
     k = min(k, object_points.shape[0])
     dist, idx = tree.query(
         local_queries + shift[query_object], k=k, distance_upper_bound=2.0 * radius, workers=1
