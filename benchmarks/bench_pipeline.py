@@ -2,8 +2,10 @@
 (front-end process + loop stages) end to end, in scans per second.
 
 The targets: never slower than the sensor (10 scans/s), and at least as fast as KISS-SLAM on this
-machine (24 scans/s; KISS-ICP alone 31). The CPU time stolen by the host during the run is printed
-too: on a shared machine it is the main source of noise in these figures.
+machine (24 scans/s; KISS-ICP alone 31, both on real KITTI scans). KISS-ICP alone is timed here on
+the same scans as the pipeline, so the pipeline's rate can be read against KISS-SLAM's 24 / 31 of
+KISS-ICP's. The CPU time stolen by the host during the run is printed too: on a shared machine it is
+the main source of noise in these figures.
 
     .venv/bin/python benchmarks/bench_pipeline.py SEQUENCE_DIR [--scans 400]
 """
@@ -29,6 +31,7 @@ from regrace_slam.submaps import SubmapBuilder  # noqa: E402
 
 SENSOR_HZ = 10.0
 KISS_SLAM_HZ = 24.0
+KISS_ICP_HZ = 31.0  # KISS-ICP alone, where KISS-SLAM ran at KISS_SLAM_HZ
 
 
 def cpu_ticks() -> tuple[int, int]:
@@ -86,7 +89,20 @@ def stage_times(seq_dir: str, n: int) -> None:
     )
 
 
-def end_to_end(seq_dir: str, n: int) -> None:
+def kiss_icp_alone(seq_dir: str, n: int) -> float:
+    """Scans per second of reading + KISS-ICP with its own thread pool, nothing else running."""
+    cfg = preset_config("cpu")
+    seq = open_sequence(seq_dir)
+    odom = KissOdometry(cfg.odometry)
+    t0 = time.perf_counter()
+    for i in range(n):
+        odom.register(seq.frame(i))
+    rate = n / (time.perf_counter() - t0)
+    print(f"KISS-ICP alone (its threads, reading included): {rate:.2f} scans/s")
+    return rate
+
+
+def end_to_end(seq_dir: str, n: int, kiss_rate: float | None) -> None:
     cfg = preset_config("cpu")
     ticks0, stolen0 = cpu_ticks()
     t0 = time.perf_counter()
@@ -103,6 +119,11 @@ def end_to_end(seq_dir: str, n: int) -> None:
         f"  {rate / SENSOR_HZ:.2f}x the sensor rate ({SENSOR_HZ:.0f} Hz), "
         f"{rate / KISS_SLAM_HZ:.2f}x KISS-SLAM ({KISS_SLAM_HZ:.0f} scans/s here)"
     )
+    if kiss_rate:
+        print(
+            f"  {rate / kiss_rate:.2f} of KISS-ICP's rate on these scans "
+            f"(KISS-SLAM: {KISS_SLAM_HZ / KISS_ICP_HZ:.2f} of KISS-ICP's on KITTI)"
+        )
     print("  " + ", ".join(f"{k} {v:.1f}" for k, v in result.timing_ms.items()))
 
 
@@ -113,9 +134,11 @@ def main() -> None:
     ap.add_argument("--skip-stages", action="store_true", help="only the end-to-end run")
     args = ap.parse_args()
     reuse_freed_memory()  # as SlamPipeline.run does
+    kiss_rate = None
     if not args.skip_stages:
         stage_times(args.sequence, args.scans)
-    end_to_end(args.sequence, args.scans)
+        kiss_rate = kiss_icp_alone(args.sequence, args.scans)
+    end_to_end(args.sequence, args.scans, kiss_rate)
 
 
 if __name__ == "__main__":

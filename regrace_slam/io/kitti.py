@@ -234,8 +234,9 @@ class KittiSequence(ScanSequence):
             frame.semantic, frame.instance = read_label(label_file, xyzi.shape[0], scan_file)
             if self.probability_dir is not None:
                 frame.probabilities = self._read_probabilities(scan_file, xyzi.shape[0])
-        finite = np.isfinite(xyzi).all(axis=1)
-        if not finite.all():
+        # One reduction over the whole array first: the per-point one costs 3 ms a scan.
+        finite = None if np.isfinite(xyzi).all() else np.isfinite(xyzi).all(axis=1)
+        if finite is not None:
             warnings.warn(
                 f"{scan_file}: dropped {int((~finite).sum())} points with NaN or infinite values",
                 InputWarning,
