@@ -27,7 +27,7 @@ class InputConfig(Section):
 
 
 class OdometryConfig(Section):
-    """KISS-ICP settings (its own defaults)."""
+    """KISS-ICP settings (its own defaults, but for one thread)."""
 
     max_range: float = Field(100.0, gt=0)
     min_range: float = Field(0.0, ge=0)
@@ -38,7 +38,11 @@ class OdometryConfig(Section):
     min_motion_th: float = Field(0.1, ge=0)
     max_num_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
-    max_num_threads: int = Field(0, ge=0)
+    # KISS-ICP's own thread pool (0: all cores) sums in a varying order, so the last bits of its poses
+    # change from run to run (up to 6e-14 m measured), and voxel and cluster boundaries turn that into
+    # different objects and loops. One thread keeps two runs on the same input identical; the loop
+    # stages run in parallel with it anyway (see frontend.py).
+    max_num_threads: int = Field(1, ge=0, description="KISS-ICP threads; 1 keeps runs reproducible")
 
 
 class SubmapConfig(Section):

@@ -55,3 +55,15 @@ def test_resumes_from_a_cached_prefix(tmp_path, kitti_dir):
     np.testing.assert_array_equal(resumed[:4], full[:4])
     # Replaying the cached prefix restores KISS-ICP's state: the continuation is the same run.
     np.testing.assert_allclose(resumed[4:], full[4:], atol=1e-6)
+
+
+def test_default_odometry_is_bit_reproducible(tmp_path, kitti_dir):
+    """Downstream voxel and cluster boundaries amplify differences in the last bits of a pose, so the
+    default configuration must give exactly the same poses on every run."""
+    seq = KittiSequence(make_kitti_sequence(tmp_path, [0, 1, 2, 3, 4, 5], kitti_dir))
+    runs = []
+    for _ in range(3):
+        odom = KissOdometry(OdometryConfig())
+        runs.append(np.stack([odom.register(seq.frame(i)) for i in range(len(seq))]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])
