@@ -90,8 +90,10 @@ def stage_times(seq_dir: str, n: int) -> None:
 
 
 def kiss_icp_alone(seq_dir: str, n: int) -> float:
-    """Scans per second of reading + KISS-ICP with its own thread pool, nothing else running."""
+    """Scans per second of reading + KISS-ICP with its own thread pool, nothing else running: KISS-ICP
+    as KISS-SLAM runs it (the pipeline's default is one thread, for reproducible runs)."""
     cfg = preset_config("cpu")
+    cfg.odometry.max_num_threads = 0
     seq = open_sequence(seq_dir)
     odom = KissOdometry(cfg.odometry)
     t0 = time.perf_counter()
