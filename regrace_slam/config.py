@@ -27,7 +27,7 @@ class InputConfig(Section):
 
 
 class OdometryConfig(Section):
-    """KISS-ICP settings (its own defaults, but for one thread)."""
+    """KISS-ICP settings (its own defaults), and the grid its poses are snapped to."""
 
     max_range: float = Field(100.0, gt=0)
     min_range: float = Field(0.0, ge=0)
@@ -38,11 +38,14 @@ class OdometryConfig(Section):
     min_motion_th: float = Field(0.1, ge=0)
     max_num_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
-    # KISS-ICP's own thread pool (0: all cores) sums in a varying order, so the last bits of its poses
-    # change from run to run (up to 6e-14 m measured), and voxel and cluster boundaries turn that into
-    # different objects and loops. One thread keeps two runs on the same input identical; the loop
-    # stages run in parallel with it anyway (see frontend.py).
-    max_num_threads: int = Field(1, ge=0, description="KISS-ICP threads; 1 keeps runs reproducible")
+    max_num_threads: int = Field(0, ge=0, description="KISS-ICP threads (0: all cores)")
+    # KISS-ICP's thread pool sums in a varying order, so the last bits of its poses change from run
+    # to run (up to 6e-14 m measured), and voxel and cluster boundaries downstream turn that into
+    # different objects and loops. Each pose is snapped to this grid before it enters KISS-ICP's state
+    # or anything else, which removes the difference unless a value falls within that noise of a
+    # grid boundary (odds about 1e-3 per 4,500-scan run). 0 and 0, or one thread, turn it off.
+    snap_m: float = Field(1e-5, ge=0, description="grid of the odometry's translations (m)")
+    snap_rad: float = Field(1e-7, ge=0, description="grid of the odometry's rotation vectors (rad)")
 
 
 class SubmapConfig(Section):

@@ -18,6 +18,25 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
 
 
+def snap_pose(T: np.ndarray, step_m: float, step_rad: float) -> np.ndarray:
+    """``T`` with its translation rounded to multiples of ``step_m`` and its rotation vector to
+    multiples of ``step_rad`` (0 leaves that part as it is).
+
+    Two poses that differ only in their last bits almost always snap to the same one: the rounding
+    noise of a parallel sum then stops where it arises instead of reaching voxel and cluster
+    boundaries downstream."""
+    import gtsam
+
+    out = np.array(T, dtype=np.float64)
+    if step_rad > 0:
+        omega = gtsam.Rot3.Logmap(gtsam.Rot3(out[:3, :3]))
+        out[:3, :3] = gtsam.Rot3.Expmap(np.round(omega / step_rad) * step_rad).matrix()
+    if step_m > 0:
+        out[:3, 3] = np.round(out[:3, 3] / step_m) * step_m
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
 def sweep_offsets(points: np.ndarray) -> np.ndarray:
     """(N,) time of each point within its sweep, in sweeps, relative to the middle (-0.5..0.5).
 

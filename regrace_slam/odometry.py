@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.config import OdometryConfig
+from regrace_slam.geometry import snap_pose
 from regrace_slam.io.atomic import atomic_path
 from regrace_slam.io.kitti import Frame
 
@@ -43,11 +44,20 @@ class KissOdometry:
         self.poses: list[np.ndarray] = []
 
     def register(self, frame: Frame, timestamps: np.ndarray | None = None) -> np.ndarray:
-        stamps = np.asarray([] if timestamps is None else timestamps, dtype=np.float64)
-        self._icp.register_frame(np.ascontiguousarray(frame.points, dtype=np.float64), stamps)
-        pose = self._icp.last_pose.copy()
-        self.poses.append(pose)
-        return pose
+        """KISS-ICP's ``register_frame``, step by step, so that the pose is snapped (see
+        ``OdometryConfig.snap_m``) before it updates the local map and the motion model."""
+        icp = self._icp
+        source, downsampled = self._preprocess(frame, timestamps)
+        sigma = icp.adaptive_threshold.get_threshold()
+        guess = icp.last_pose @ icp.last_delta
+        pose = icp.registration.align_points_to_map(
+            points=source,
+            voxel_map=icp.local_map,
+            initial_guess=guess,
+            max_correspondance_distance=3.0 * sigma,
+            kernel=sigma,
+        )
+        return self._advance(downsampled, snap_pose(pose, self.cfg.snap_m, self.cfg.snap_rad))
 
     def replay(self, frame: Frame, pose: np.ndarray, timestamps: np.ndarray | None = None) -> None:
         """Advance the state as ``register`` would have, but with a known (cached) pose and no ICP.
@@ -55,18 +65,25 @@ class KissOdometry:
         KISS-ICP's state after a scan (local map, adaptive threshold, constant-velocity model)
         depends only on the scans and the poses found for them, so replaying a cached prefix puts
         the odometry exactly where the interrupted run was."""
+        _, downsampled = self._preprocess(frame, timestamps)
+        self._advance(downsampled, np.asarray(pose, dtype=np.float64))
+
+    def _preprocess(self, frame: Frame, timestamps: np.ndarray | None):
         icp = self._icp
         stamps = np.asarray([] if timestamps is None else timestamps, dtype=np.float64)
         points = icp.preprocessor.preprocess(
             np.ascontiguousarray(frame.points, dtype=np.float64), stamps, icp.last_delta
         )
-        _, downsampled = icp.voxelize(points)
-        pose = np.asarray(pose, dtype=np.float64)
+        return icp.voxelize(points)
+
+    def _advance(self, downsampled: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        icp = self._icp
         icp.adaptive_threshold.update_model_deviation(np.linalg.inv(icp.last_pose @ icp.last_delta) @ pose)
         icp.local_map.update(downsampled, pose)
         icp.last_delta = np.linalg.inv(icp.last_pose) @ pose
         icp.last_pose = pose.copy()
         self.poses.append(pose.copy())
+        return pose
 
 
 def odometry_fingerprint(cfg: OdometryConfig, sequence_root: Path, n_scans: int) -> str:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from regrace_slam.config import OdometryConfig
+from regrace_slam.geometry import rotation_angle_deg, snap_pose
 from regrace_slam.io.kitti import KittiSequence
 from regrace_slam.odometry import KissOdometry, OdometryCache, odometry_fingerprint, run_odometry
 from tests.conftest import make_kitti_sequence
@@ -57,13 +58,41 @@ def test_resumes_from_a_cached_prefix(tmp_path, kitti_dir):
     np.testing.assert_allclose(resumed[4:], full[4:], atol=1e-6)
 
 
+def _odometry_in_fresh_process(scan_dir: str, overrides: dict) -> np.ndarray:
+    """Poses of a whole run, in a process of its own: KISS-ICP fixes its thread count once per process."""
+    seq = KittiSequence(scan_dir)
+    odom = KissOdometry(OdometryConfig(**overrides))
+    return np.stack([odom.register(seq.frame(i)) for i in range(len(seq))])
+
+
+def _three_runs(scan_dir, overrides: dict) -> list[np.ndarray]:
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
+        return [pool.apply(_odometry_in_fresh_process, (str(scan_dir), overrides)) for _ in range(3)]
+
+
 def test_default_odometry_is_bit_reproducible(tmp_path, kitti_dir):
     """Downstream voxel and cluster boundaries amplify differences in the last bits of a pose, so the
-    default configuration must give exactly the same poses on every run."""
-    seq = KittiSequence(make_kitti_sequence(tmp_path, [0, 1, 2, 3, 4, 5], kitti_dir))
-    runs = []
-    for _ in range(3):
-        odom = KissOdometry(OdometryConfig())
-        runs.append(np.stack([odom.register(seq.frame(i)) for i in range(len(seq))]))
+    default configuration, with KISS-ICP's thread pool, must give exactly the same poses every run."""
+    scans = make_kitti_sequence(tmp_path, [0, 1, 2, 3, 4, 5], kitti_dir)
+    runs = _three_runs(scans, {})
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
+    assert np.linalg.norm(runs[0][-1][:3, 3]) > 2.0  # the car moved: the poses are not trivially equal
+
+
+def test_snapped_pose_stays_within_its_grid():
+    import gtsam
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        T = gtsam.Pose3.Expmap(rng.normal(size=6) * [1, 1, 1, 100, 100, 5]).matrix()
+        snapped = snap_pose(T, 1e-5, 1e-7)
+        assert np.abs(snapped[:3, 3] - T[:3, 3]).max() <= 0.5e-5 + 1e-12
+        assert rotation_angle_deg(snapped[:3, :3].T @ T[:3, :3]) < np.degrees(1e-6)
+        np.testing.assert_allclose(snapped[:3, :3] @ snapped[:3, :3].T, np.eye(3), atol=1e-12)
+        # A difference in the last bits snaps to the same pose (away from a grid boundary).
+        nudged = T.copy()
+        nudged[:3, 3] += 3e-14
+        np.testing.assert_array_equal(snap_pose(nudged, 1e-5, 1e-7)[:3, 3], snapped[:3, 3])
