@@ -123,7 +123,7 @@ def run_slam(
         metrics = write_outputs(
             out,
             result,
-            cfg,
+            result.config,
             sequence,
             write_map=write_map,
             progress=(lambda k: progress.advance(map_task, k)) if write_map else None,

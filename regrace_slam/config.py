@@ -55,10 +55,11 @@ class SubmapConfig(Section):
         10.0, ge=0, description="distance between the first scans of consecutive submaps; 0: one per scan"
     )
     max_scans: int = Field(400, ge=1, description="a window also closes after this many scans (a parked car)")
-    deskew: bool = Field(
-        True,
+    deskew: bool | None = Field(
+        None,
         description="undo each scan's motion distortion (constant velocity between consecutive poses) "
-        "before fusing it; off for sensors that deliver motion-compensated scans",
+        "before fusing it; unset: on, unless the sequence's scans are known to be motion-compensated "
+        "(KITTI odometry scans are; the simulator's and a plain folder's are taken as raw)",
     )
 
 
@@ -289,6 +290,15 @@ def load_config(path: str | Path | None, base: Config | None = None) -> Config:
     if base is not None:
         data = _merge(base.model_dump(mode="json"), data or {})
     return config_from_dict(data, path)
+
+
+def resolve_deskew(cfg: Config, motion_compensated: bool | None) -> Config:
+    """``cfg`` with ``submaps.deskew`` decided for a sequence: as set, or, when unset, on unless the
+    sequence's scans are known to be motion-compensated (deskewing those again would smear them)."""
+    if cfg.submaps.deskew is not None:
+        return cfg
+    submaps = cfg.submaps.model_copy(update={"deskew": not motion_compensated})
+    return cfg.model_copy(update={"submaps": submaps})
 
 
 def dump_config(cfg: Config) -> str:

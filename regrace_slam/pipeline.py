@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.backend import PoseGraph, interpolate_scan_poses
-from regrace_slam.config import Config
+from regrace_slam.config import Config, resolve_deskew
 from regrace_slam.frontend import Frontend
 from regrace_slam.geometry import rotation_angle_deg
 from regrace_slam.loops.detector import LoopDetector
@@ -82,6 +82,7 @@ class SlamResult:
     ground_truth: np.ndarray | None
     calib: np.ndarray | None
     graph: PoseGraph
+    config: Config  # as run: ``submaps.deskew`` decided for the sequence
 
 
 def loop_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -157,6 +158,7 @@ class SlamPipeline:
 
             raise InputError(sequence.root, f"a SLAM run needs at least 2 scans, found {n}")
         labelled = bool(sequence.has_labels) and self.cfg.input.labels != "none"
+        cfg = resolve_deskew(self.cfg, sequence.motion_compensated)
         start_wall = time.perf_counter()
         timer = _Timer()
 
@@ -169,7 +171,7 @@ class SlamPipeline:
             cache_dir.mkdir(parents=True, exist_ok=True)
             odo_cache = OdometryCache(cache_dir, odo_fp)
             submap_cache = SubmapCache(
-                cache_dir / "submaps", submap_fingerprint(self.cfg, odo_fp, labelled, self.model.metadata)
+                cache_dir / "submaps", submap_fingerprint(cfg, odo_fp, labelled, self.model.metadata)
             )
         cached_poses = odo_cache.load()[:n] if odo_cache is not None else np.zeros((0, 4, 4))
 
@@ -178,7 +180,7 @@ class SlamPipeline:
         graph, loops = state.graph, state.loops
         submaps: list[SubmapRecord] = []
         cache_spec = (odo_cache.path.parent, odo_cache.fingerprint) if odo_cache is not None else None
-        with Frontend(self.cfg, sequence, n, cached_poses, cache_spec) as frontend:
+        with Frontend(cfg, sequence, n, cached_poses, cache_spec) as frontend:
             for pending in frontend.submaps():
                 objects, descriptor = self._describe(pending, labelled, submap_cache, timer)
                 self._close_loops(pending, objects, descriptor, state)
@@ -243,6 +245,7 @@ class SlamPipeline:
             ground_truth=gt,
             calib=sequence.calib,
             graph=graph,
+            config=cfg,
         )
 
     def _describe(self, pending: PendingSubmap, labelled: bool, cache, timer: _Timer):

@@ -196,8 +196,8 @@ class SweepMotion:
     """The motion to deskew each scan of a stream with: inv(T_prev) @ T_scan between consecutive
     scans (constant velocity), None for a scan without its predecessor or with deskewing off."""
 
-    def __init__(self, enabled: bool = True):
-        self.enabled = enabled
+    def __init__(self, enabled: bool | None = True):
+        self.enabled = enabled is not False  # None (not decided for a sequence): raw scans, the usual case
         self._last: tuple[int, np.ndarray] | None = None
 
     def step(self, index: int, pose: np.ndarray) -> np.ndarray | None:

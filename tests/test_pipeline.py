@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from regrace_slam.config import Config, SimulationConfig
 
@@ -105,6 +106,8 @@ def test_run_writes_every_output(run_dir):
     assert slam.shape == (metrics["scans"], 12)
     assert metrics["submaps"] >= 5
     assert metrics["odometry"]["ate_rmse_m"] is not None  # the simulator gives ground truth
+    # The simulator's sweeps are raw: the run deskewed them, and config.yaml says so.
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["submaps"]["deskew"] is True
 
 
 def test_same_inputs_give_the_same_trajectory(run_dir, tiny, weights, tmp_path):

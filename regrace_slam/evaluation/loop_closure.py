@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from regrace_slam.config import Config
+from regrace_slam.config import Config, resolve_deskew
 from regrace_slam.errors import InputError
 from regrace_slam.evaluation.place_recognition import PlaceRecognitionMetrics, evaluate_place_recognition
 from regrace_slam.evaluation.registration_eval import (
@@ -92,7 +92,8 @@ def build_evaluation_submaps(
         objects.extend(_thin(o, keep_points) for o in pending)
         pending.clear()
 
-    submap_cfg = cfg.submaps.model_copy(update={"stride_m": stride_m})
+    compensated = getattr(sequence, "motion_compensated", None)
+    submap_cfg = resolve_deskew(cfg, compensated).submaps.model_copy(update={"stride_m": stride_m})
     for submap in build_submaps(sequence, gt, submap_cfg, progress=progress):
         if labelled:
             obj = extract_objects(submap, cfg.objects)

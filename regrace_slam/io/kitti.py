@@ -9,6 +9,7 @@ Only the small text files are read on opening; scans are read one at a time.
 
 from __future__ import annotations
 
+import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,10 +110,24 @@ def camera_poses_from_velo(poses_velo: np.ndarray, tr: np.ndarray) -> np.ndarray
     return tr[None] @ poses_velo @ np.linalg.inv(tr)[None]
 
 
+def kitti_scans_compensated(seq_dir: str | Path) -> bool:
+    """Whether the scans of a KITTI-layout folder are motion-compensated. KITTI's odometry scans are;
+    the simulator writes the same layout with raw sweeps and says so in its ``world.json``."""
+    info = Path(seq_dir) / "world.json"
+    if not info.is_file():
+        return True
+    try:
+        sensor = json.loads(info.read_text()).get("sensor", {})
+    except (OSError, ValueError, AttributeError) as err:
+        raise InputError(info, f"not a readable simulation description ({err})") from None
+    return bool(sensor.get("deskewed", True))
+
+
 class ScanSequence:
     """What every reader offers: ``len``, indexing and iteration over ``frame(i)``, one scan at a time."""
 
     scan_files: list[Path]
+    motion_compensated: bool | None = None  # None: not known (``submaps.deskew`` then deskews)
 
     def frame(self, index: int) -> Frame:
         raise NotImplementedError
@@ -158,6 +173,7 @@ class KittiSequence(ScanSequence):
         except ValueError:
             raise InputError(velodyne, "scan file names must be frame numbers (NNNNNN.bin)") from None
         self.name = self.root.name
+        self.motion_compensated = kitti_scans_compensated(self.root)
 
         self.calib = read_calib(calib_file or self.root / "calib.txt")
         times_path = Path(times_file or self.root / "times.txt")

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from regrace_slam.config import Config
+from regrace_slam.config import Config, resolve_deskew
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import atomic_path
+from regrace_slam.io.kitti import kitti_scans_compensated
 from regrace_slam.objects.cache import ObjectCache, load_objects
 from regrace_slam.objects.types import SubmapObjects
 
@@ -132,6 +133,7 @@ def build_sequence_cache(
     from regrace_slam.submaps import build_submaps
 
     seq_dir, cache_dir = Path(seq_dir), Path(cache_dir)
+    cfg = resolve_deskew(cfg, kitti_scans_compensated(seq_dir))
     fingerprint = cache_fingerprint(seq_dir, cfg)
     if index_fingerprint(cache_dir) == fingerprint:
         return read_index(cache_dir)

@@ -128,3 +128,26 @@ def test_plain_folder_of_scans(kitti_dir):
     assert isinstance(s, FolderSequence) and len(s) == 11 and s.gt_poses is None
     assert s.frame(0).points.shape[0] > 100_000
     assert s.times[3] == pytest.approx(0.3)
+
+
+def test_which_scans_are_motion_compensated(tmp_path, kitti_dir):
+    """KITTI odometry scans come deskewed; the simulator's (same layout) and a plain folder's do not
+    say, and an unset ``submaps.deskew`` follows that."""
+    import json
+
+    from regrace_slam.config import Config, resolve_deskew
+
+    kitti = KittiSequence(make_kitti_sequence(tmp_path, [0, 1], kitti_dir))
+    assert kitti.motion_compensated is True
+    assert resolve_deskew(Config(), kitti.motion_compensated).submaps.deskew is False
+    (kitti.root / "world.json").write_text(json.dumps({"sensor": {"deskewed": False}}))
+    assert KittiSequence(kitti.root).motion_compensated is False
+    plain = open_sequence(kitti_dir / "real" / "00" / "velodyne")
+    assert plain.motion_compensated is None
+    assert resolve_deskew(Config(), plain.motion_compensated).submaps.deskew is True
+    forced = Config()
+    forced.submaps.deskew = True
+    assert resolve_deskew(forced, True).submaps.deskew is True  # a setting is never overridden
+    (kitti.root / "world.json").write_text("{not json")
+    with pytest.raises(InputError, match="world.json"):
+        KittiSequence(kitti.root)
