@@ -91,7 +91,7 @@ def stage_times(seq_dir: str, n: int) -> None:
 
 def kiss_icp_alone(seq_dir: str, n: int) -> float:
     """Scans per second of reading + KISS-ICP with its own thread pool, nothing else running: KISS-ICP
-    as KISS-SLAM runs it (the pipeline's default is one thread, for reproducible runs)."""
+    as KISS-SLAM runs it (and as the pipeline does, which only adds the snapping of its poses)."""
     cfg = preset_config("cpu")
     cfg.odometry.max_num_threads = 0
     seq = open_sequence(seq_dir)

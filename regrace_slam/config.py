@@ -43,7 +43,8 @@ class OdometryConfig(Section):
     # to run (up to 6e-14 m measured), and voxel and cluster boundaries downstream turn that into
     # different objects and loops. Each pose is snapped to this grid before it enters KISS-ICP's state
     # or anything else, which removes the difference unless a value falls within that noise of a
-    # grid boundary (odds about 1e-3 per 4,500-scan run). 0 and 0, or one thread, turn it off.
+    # grid boundary (odds about 1e-3 per 4,500-scan run). snap_m and snap_rad 0 turn it off, after
+    # which only one thread (max_num_threads 1) keeps runs reproducible.
     snap_m: float = Field(1e-5, ge=0, description="grid of the odometry's translations (m)")
     snap_rad: float = Field(1e-7, ge=0, description="grid of the odometry's rotation vectors (rad)")
 
