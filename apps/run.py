@@ -192,6 +192,7 @@ def register(app: typer.Typer) -> None:
         voxel: float = typer.Option(0.25, "--voxel", help="map voxel size [m]"),
     ) -> None:
         """Rebuild map.ply of a finished run from its scans and optimized poses."""
+        from regrace_slam.config import load_config, resolve_deskew
         from regrace_slam.io.folder import open_sequence
         from regrace_slam.io.trajectory import read_kitti_poses
         from regrace_slam.mapping import write_map
@@ -202,6 +203,9 @@ def register(app: typer.Typer) -> None:
         info = json.loads(info_path.read_text())
         poses = read_kitti_poses(run_dir / "poses_slam.txt")
         sequence = open_sequence(info["sequence_dir"], info["labels"])
+        config_path = run_dir / "config.yaml"
+        cfg = load_config(config_path if config_path.is_file() else None)
+        deskew = resolve_deskew(cfg, sequence.motion_compensated).submaps.deskew
         with _progress() as progress:
             task = progress.add_task("map", total=poses.shape[0], rate="", info="")
             count = write_map(
@@ -210,5 +214,6 @@ def register(app: typer.Typer) -> None:
                 poses,
                 voxel,
                 progress=lambda k: progress.advance(task, k),
+                deskew=deskew,
             )
         console.print(f"{run_dir / 'map.ply'}: {count} points")

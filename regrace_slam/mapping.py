@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from regrace_slam.geometry import transform_points
+from regrace_slam.geometry import deskew_points, transform_points
 from regrace_slam.io.pointcloud import write_ply
 from regrace_slam.semantics import colours
 
@@ -28,10 +28,16 @@ def fuse_map(
     voxel_m: float = 0.25,
     chunk: int = 25,
     progress: Callable[[int], None] | None = None,
+    deskew: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3) world points, one per ``voxel_m`` cell, and their (M,) raw semantic labels.
 
-    Streams the first ``len(poses)`` scans; within each cell the first point seen is kept."""
+    Streams the first ``len(poses)`` scans; within each cell the first point seen is kept. With
+    ``deskew`` (raw sweeps, as decided by ``submaps.deskew``), each scan is deskewed first with the
+    motion between its pose and its predecessor's, as the submaps were."""
+    from regrace_slam.submaps import SweepMotion
+
+    motion = SweepMotion(deskew)
     kept_keys = np.zeros(0, np.int64)
     kept_points = np.zeros((0, 3), np.float32)
     kept_labels = np.zeros(0, np.uint16)
@@ -48,7 +54,9 @@ def fuse_map(
 
     for i in range(poses.shape[0]):
         frame = sequence.frame(i)
-        world = transform_points(poses[i], frame.points)
+        sweep = motion.step(i, poses[i])
+        points = frame.points if sweep is None else deskew_points(frame.points, sweep)
+        world = transform_points(poses[i], points)
         keys = _pack(world, voxel_m)
         first = _first_per_voxel(keys)
         batch_keys.append(keys[first])
@@ -75,8 +83,10 @@ def map_colours(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
     return matplotlib.colormaps["viridis"](np.clip((z - lo) / max(hi - lo, 1e-6), 0, 1))[:, :3]
 
 
-def write_map(path: str | Path, sequence, poses: np.ndarray, voxel_m: float = 0.25, progress=None) -> int:
+def write_map(
+    path: str | Path, sequence, poses: np.ndarray, voxel_m: float = 0.25, progress=None, deskew: bool = False
+) -> int:
     """Fuse the map and write it as a coloured PLY (atomically); returns the number of points."""
-    points, labels = fuse_map(sequence, poses, voxel_m, progress=progress)
+    points, labels = fuse_map(sequence, poses, voxel_m, progress=progress, deskew=deskew)
     write_ply(path, points, map_colours(points, labels))
     return int(points.shape[0])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from regrace_slam.config import Config, dump_config
+from regrace_slam.config import Config, dump_config, resolve_deskew
 from regrace_slam.io.atomic import atomic_open, atomic_write_text
 from regrace_slam.io.kitti import camera_poses_from_velo
 from regrace_slam.io.trajectory import write_kitti_poses, write_tum_poses
@@ -151,7 +151,8 @@ def write_outputs(
     if write_map and sequence is not None:
         from regrace_slam.mapping import write_map as fuse_and_write
 
-        fuse_and_write(out / "map.ply", sequence, result.slam, progress=progress)
+        deskew = resolve_deskew(cfg, getattr(sequence, "motion_compensated", None)).submaps.deskew
+        fuse_and_write(out / "map.ply", sequence, result.slam, progress=progress, deskew=deskew)
     metrics = run_metrics(result)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics
