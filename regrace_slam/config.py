@@ -24,6 +24,12 @@ class InputConfig(Section):
     labels: Literal["auto", "gt", "predicted", "none"] = "auto"
     # Folder (beside velodyne/) with per-scan predicted labels, used by labels=predicted.
     predicted_dir: str = "predictions"
+    elevation_correction_deg: float | None = Field(
+        None,
+        description="added to every point's elevation as a scan is read; unset: 0.205 for KITTI-layout "
+        "sequences (KITTI's HDL-64E reads that much low; KISS-ICP's KITTI loader corrects it too, and "
+        "the simulator models it), 0 for a plain folder of scans",
+    )
 
 
 class OdometryConfig(Section):

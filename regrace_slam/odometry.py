@@ -86,10 +86,16 @@ class KissOdometry:
         return pose
 
 
-def odometry_fingerprint(cfg: OdometryConfig, sequence_root: Path, n_scans: int) -> str:
-    """Identifies what a cache was computed from, so a changed config or sequence invalidates it."""
+def odometry_fingerprint(cfg: OdometryConfig, sequence, n_scans: int) -> str:
+    """Identifies what a cache was computed from, so a changed config or sequence (or the correction
+    applied to its scans as they are read) invalidates it."""
     payload = json.dumps(
-        {"cfg": cfg.model_dump(mode="json"), "root": str(Path(sequence_root).resolve()), "n": n_scans},
+        {
+            "cfg": cfg.model_dump(mode="json"),
+            "root": str(Path(sequence.root).resolve()),
+            "n": n_scans,
+            "elevation_correction_deg": getattr(sequence, "elevation_correction_deg", 0.0),
+        },
         sort_keys=True,
     )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
@@ -129,7 +135,7 @@ def run_odometry(
     cache = None
     cached = np.zeros((0, 4, 4))
     if cache_dir is not None:
-        cache = OdometryCache(cache_dir, odometry_fingerprint(cfg, sequence.root, n))
+        cache = OdometryCache(cache_dir, odometry_fingerprint(cfg, sequence, n))
         cached = cache.load()[:n]
     if cached.shape[0] == n:
         if progress:

@@ -151,7 +151,8 @@ class SlamPipeline:
         from regrace_slam.io.folder import open_sequence
 
         if isinstance(sequence, (str, Path)):
-            sequence = open_sequence(sequence, self.cfg.input.labels, self.cfg.input.predicted_dir)
+            inp = self.cfg.input
+            sequence = open_sequence(sequence, inp.labels, inp.predicted_dir, inp.elevation_correction_deg)
         n = len(sequence) if max_scans is None else min(len(sequence), max_scans)
         if n < 2:
             from regrace_slam.errors import InputError
@@ -162,7 +163,7 @@ class SlamPipeline:
         start_wall = time.perf_counter()
         timer = _Timer()
 
-        odo_fp = odometry_fingerprint(self.cfg.odometry, sequence.root, n)
+        odo_fp = odometry_fingerprint(self.cfg.odometry, sequence, n)
         odo_cache = submap_cache = None
         if self.out_dir is not None:
             cache_dir = self.out_dir / "cache"

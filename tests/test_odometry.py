@@ -34,7 +34,7 @@ def test_cache_is_reused_and_invalidated(tmp_path, kitti_dir):
     cfg = OdometryConfig()
     first = run_odometry(seq, cfg, cache_dir=tmp_path / "run")
     assert first.shape == (3, 4, 4)
-    cache = OdometryCache(tmp_path / "run", odometry_fingerprint(cfg, seq.root, 3))
+    cache = OdometryCache(tmp_path / "run", odometry_fingerprint(cfg, seq, 3))
     np.testing.assert_array_equal(cache.load(), first)
     # A second run reads the cache: poisoning it shows it was not recomputed.
     poisoned = first.copy()
@@ -50,7 +50,7 @@ def test_resumes_from_a_cached_prefix(tmp_path, kitti_dir):
     seq = KittiSequence(make_kitti_sequence(tmp_path / "data", [0, 1, 2, 3, 4, 5], kitti_dir))
     cfg = OdometryConfig()
     full = run_odometry(seq, cfg)
-    cache = OdometryCache(tmp_path / "run", odometry_fingerprint(cfg, seq.root, 6))
+    cache = OdometryCache(tmp_path / "run", odometry_fingerprint(cfg, seq, 6))
     cache.save(full[:4])
     resumed = run_odometry(seq, cfg, cache_dir=tmp_path / "run")
     np.testing.assert_array_equal(resumed[:4], full[:4])

@@ -67,13 +67,20 @@ class FolderSequence(ScanSequence):
         )
 
 
-def open_sequence(path: str | Path, labels: str = "auto", predicted_dir: str = "predictions", **files):
-    """A KITTI-layout sequence when ``path`` has a velodyne/ folder, else a plain folder of scans."""
+def open_sequence(
+    path: str | Path,
+    labels: str = "auto",
+    predicted_dir: str = "predictions",
+    elevation_correction_deg: float | None = None,
+    **files,
+):
+    """A KITTI-layout sequence when ``path`` has a velodyne/ folder, else a plain folder of scans
+    (read as they are: ``elevation_correction_deg`` applies to KITTI-layout scans)."""
     path = Path(path)
     if not path.exists():
         raise InputError(path, "sequence folder does not exist")
     if (path / "velodyne").is_dir():
-        return KittiSequence(path, labels=labels, predicted_dir=predicted_dir, **files)
+        return KittiSequence(path, labels, predicted_dir, elevation_correction_deg, **files)
     if labels in ("gt", "predicted"):
         raise InputError(path, f"labels={labels} needs a KITTI-layout sequence with velodyne/ and labels/")
     return FolderSequence(path)

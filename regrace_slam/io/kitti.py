@@ -110,6 +110,27 @@ def camera_poses_from_velo(poses_velo: np.ndarray, tr: np.ndarray) -> np.ndarray
     return tr[None] @ poses_velo @ np.linalg.inv(tr)[None]
 
 
+KITTI_ELEVATION_BIAS_DEG = 0.205  # KITTI's HDL-64E: its beams point higher than its calibration says
+
+
+def correct_elevation(points: np.ndarray, degrees: float) -> np.ndarray:
+    """(N, 3) float64 points with their elevation about the sensor raised by ``degrees``, range and
+    azimuth kept: the (horizontal distance, height) of each point rotated by that angle."""
+    if degrees == 0.0:
+        return np.asarray(points, dtype=np.float64)
+    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    # Axis-major while computing: 7x faster than working on the columns of an (N, 3) array.
+    x, y, z = np.array(np.asarray(points).T, dtype=np.float64)
+    r = np.sqrt(x * x + y * y)
+    # r below a nanometre only on the vertical axis, which a spinning LiDAR never sees.
+    scale = c - z * (s / np.maximum(r, 1e-9))
+    out = np.empty((x.shape[0], 3))
+    np.multiply(x, scale, out=out[:, 0])
+    np.multiply(y, scale, out=out[:, 1])
+    out[:, 2] = r * s + z * c
+    return out
+
+
 def kitti_scans_compensated(seq_dir: str | Path) -> bool:
     """Whether the scans of a KITTI-layout folder are motion-compensated. KITTI's odometry scans are;
     the simulator writes the same layout with raw sweeps and says so in its ``world.json``."""
@@ -155,6 +176,7 @@ class KittiSequence(ScanSequence):
         seq_dir: str | Path,
         labels: str = "auto",
         predicted_dir: str = "predictions",
+        elevation_correction_deg: float | None = None,
         calib_file: str | Path | None = None,
         times_file: str | Path | None = None,
         poses_file: str | Path | None = None,
@@ -174,6 +196,9 @@ class KittiSequence(ScanSequence):
             raise InputError(velodyne, "scan file names must be frame numbers (NNNNNN.bin)") from None
         self.name = self.root.name
         self.motion_compensated = kitti_scans_compensated(self.root)
+        self.elevation_correction_deg = (
+            KITTI_ELEVATION_BIAS_DEG if elevation_correction_deg is None else float(elevation_correction_deg)
+        )
 
         self.calib = read_calib(calib_file or self.root / "calib.txt")
         times_path = Path(times_file or self.root / "times.txt")
@@ -239,7 +264,7 @@ class KittiSequence(ScanSequence):
         frame = Frame(
             index=index,
             frame_id=int(self.frame_ids[index]),
-            points=xyzi[:, :3].astype(np.float64),
+            points=correct_elevation(xyzi[:, :3], self.elevation_correction_deg),
             intensity=xyzi[:, 3].copy(),
             timestamp=float(self.times[index]),
         )

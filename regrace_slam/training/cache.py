@@ -137,7 +137,8 @@ def build_sequence_cache(
     fingerprint = cache_fingerprint(seq_dir, cfg)
     if index_fingerprint(cache_dir) == fingerprint:
         return read_index(cache_dir)
-    sequence = KittiSequence(seq_dir, labels=cfg.input.labels, predicted_dir=cfg.input.predicted_dir)
+    inp = cfg.input
+    sequence = KittiSequence(seq_dir, inp.labels, inp.predicted_dir, inp.elevation_correction_deg)
     if sequence.gt_poses is None:
         raise InputError(seq_dir, "training needs ground-truth poses (poses.txt or ../../poses/NAME.txt)")
     mode = "semantic" if sequence.has_labels else "labelfree"

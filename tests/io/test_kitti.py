@@ -17,7 +17,7 @@ def seq(tmp_path):
 
 
 def test_reads_points_labels_times_and_poses(seq):
-    s = KittiSequence(seq)
+    s = KittiSequence(seq, elevation_correction_deg=0)  # the points exactly as written
     assert len(s) == 3 and s.has_labels
     f = s.frame(1)
     assert f.points.shape == (2000, 3) and f.semantic.shape == (2000,) and f.instance.shape == (2000,)
@@ -151,3 +151,21 @@ def test_which_scans_are_motion_compensated(tmp_path, kitti_dir):
     (kitti.root / "world.json").write_text("{not json")
     with pytest.raises(InputError, match="world.json"):
         KittiSequence(kitti.root)
+
+
+def test_kitti_scans_get_kiss_icps_elevation_correction(tmp_path, kitti_dir):
+    """KITTI's HDL-64E reads 0.205 deg low; KITTI-layout scans are corrected as KISS-ICP's own KITTI
+    loader corrects them (its C++ routine is the reference), plain folders are read as they are."""
+    from kiss_icp.pybind import kiss_icp_pybind
+
+    seq_dir = make_kitti_sequence(tmp_path, [94], kitti_dir)
+    raw = np.fromfile(seq_dir / "velodyne" / "000094.bin", dtype=np.float32).reshape(-1, 4)[:, :3]
+    reference = np.asarray(
+        kiss_icp_pybind._correct_kitti_scan(kiss_icp_pybind._Vector3dVector(raw.astype(np.float64)))
+    )
+    corrected = KittiSequence(seq_dir).frame(0).points
+    assert np.abs(corrected - reference).max() < 1e-9
+    assert np.abs(corrected - raw).max() > 0.1  # far points move by decimetres
+    np.testing.assert_array_equal(KittiSequence(seq_dir, elevation_correction_deg=0).frame(0).points, raw)
+    plain = open_sequence(seq_dir / "velodyne", elevation_correction_deg=0.205)
+    np.testing.assert_array_equal(plain.frame(0).points, raw)
