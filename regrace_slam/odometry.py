@@ -46,17 +46,8 @@ class KissOdometry:
     def register(self, frame: Frame, timestamps: np.ndarray | None = None) -> np.ndarray:
         """KISS-ICP's ``register_frame``, step by step, so that the pose is snapped (see
         ``OdometryConfig.snap_m``) before it updates the local map and the motion model."""
-        icp = self._icp
         source, downsampled = self._preprocess(frame, timestamps)
-        sigma = icp.adaptive_threshold.get_threshold()
-        guess = icp.last_pose @ icp.last_delta
-        pose = icp.registration.align_points_to_map(
-            points=source,
-            voxel_map=icp.local_map,
-            initial_guess=guess,
-            max_correspondance_distance=3.0 * sigma,
-            kernel=sigma,
-        )
+        pose = self._align(source)
         return self._advance(downsampled, snap_pose(pose, self.cfg.snap_m, self.cfg.snap_rad))
 
     def replay(self, frame: Frame, pose: np.ndarray, timestamps: np.ndarray | None = None) -> None:
@@ -75,6 +66,19 @@ class KissOdometry:
             np.ascontiguousarray(frame.points, dtype=np.float64), stamps, icp.last_delta
         )
         return icp.voxelize(points)
+
+    def _align(self, source: np.ndarray, guess: np.ndarray | None = None, registration=None) -> np.ndarray:
+        """ICP of ``source`` against the local map, from the constant-velocity prediction (or
+        ``guess``), with KISS-ICP's adaptive threshold."""
+        icp = self._icp
+        sigma = icp.adaptive_threshold.get_threshold()
+        return (registration or icp.registration).align_points_to_map(
+            points=source,
+            voxel_map=icp.local_map,
+            initial_guess=icp.last_pose @ icp.last_delta if guess is None else guess,
+            max_correspondance_distance=3.0 * sigma,
+            kernel=sigma,
+        )
 
     def _advance(self, downsampled: np.ndarray, pose: np.ndarray) -> np.ndarray:
         icp = self._icp

@@ -1,0 +1,96 @@
+"""Where KISS-ICP's time goes, one thread: milliseconds per scan of each of its steps, and the ICP
+iterations a scan needs (what sets the pipeline's pace on scans that converge slowly).
+
+The steps are KISS-ICP's own (``KissOdometry.register`` runs them one by one). Iterations are
+counted on a copy of each registration by chaining single-iteration calls from the same initial
+guess until the step is under KISS-ICP's convergence criterion, so the run itself is untouched.
+
+    .venv/bin/python benchmarks/bench_odometry.py SEQUENCE_DIR [--scans 150] [--no-iterations]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_pipeline import cpu_ticks  # noqa: E402
+
+from apps.run import preset_config  # noqa: E402
+from regrace_slam.geometry import snap_pose  # noqa: E402
+from regrace_slam.io.folder import open_sequence  # noqa: E402
+from regrace_slam.odometry import KissOdometry  # noqa: E402
+
+
+def count_iterations(odom: KissOdometry, source: np.ndarray, one_step, criterion: float, cap=500) -> int:
+    """Iterations KISS-ICP's loop runs on this scan: single steps from the same prediction until one
+    is under the convergence criterion."""
+    icp = odom._icp
+    pose = icp.last_pose @ icp.last_delta
+    for k in range(1, cap + 1):
+        nxt = odom._align(source, guess=pose, registration=one_step)
+        step = np.linalg.norm(np.linalg.inv(pose) @ nxt - np.eye(4))
+        pose = nxt
+        if step < criterion:
+            return k
+    return cap
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sequence")
+    ap.add_argument("--scans", type=int, default=150)
+    ap.add_argument("--no-iterations", action="store_true", help="skip counting ICP iterations")
+    args = ap.parse_args()
+
+    from kiss_icp.registration import Registration
+
+    cfg = preset_config("cpu")
+    cfg.odometry.max_num_threads = 1
+    seq = open_sequence(args.sequence, elevation_correction_deg=cfg.input.elevation_correction_deg)
+    n = min(args.scans, len(seq))
+    odom = KissOdometry(cfg.odometry)
+    one_step = Registration(1, cfg.odometry.convergence_criterion, 1)
+    seconds = dict.fromkeys(("read", "preprocess+voxelize", "registration", "update"), 0.0)
+    iterations, sources = [], []
+    ticks0, stolen0 = cpu_ticks()
+    for i in range(n):
+        t0 = time.perf_counter()
+        frame = seq.frame(i)
+        t1 = time.perf_counter()
+        source, downsampled = odom._preprocess(frame, None)
+        t2 = time.perf_counter()
+        pose = odom._align(source)
+        t3 = time.perf_counter()
+        if not args.no_iterations and i > 0:
+            iterations.append(count_iterations(odom, source, one_step, cfg.odometry.convergence_criterion))
+        t4 = time.perf_counter()
+        odom._advance(downsampled, snap_pose(pose, cfg.odometry.snap_m, cfg.odometry.snap_rad))
+        t5 = time.perf_counter()
+        for key, dt in zip(seconds, (t1 - t0, t2 - t1, t3 - t2, t5 - t4)):
+            seconds[key] += dt
+        sources.append(len(source))
+    ticks1, stolen1 = cpu_ticks()
+    total = sum(seconds.values())
+    steal = (stolen1 - stolen0) / max(ticks1 - ticks0, 1)
+    print(f"KISS-ICP on one thread, {n} scans ({100 * steal:.0f} % of the CPU stolen meanwhile)")
+    for key, s in seconds.items():
+        print(f"  {key:<20} {1e3 * s / n:7.1f} ms/scan")
+    print(f"  {'total':<20} {1e3 * total / n:7.1f} ms/scan = {n / total:.2f} scans/s")
+    print(f"  source points a scan: {np.mean(sources):.0f}")
+    if iterations:
+        it = np.asarray(iterations)
+        print(
+            f"  ICP iterations a scan: mean {it.mean():.1f}, median {np.median(it):.0f}, "
+            f"90th percentile {np.percentile(it, 90):.0f}, max {it.max()}; "
+            f"{1e3 * seconds['registration'] / n / it.mean():.1f} ms an iteration"
+        )
+
+
+if __name__ == "__main__":
+    main()
