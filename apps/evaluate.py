@@ -63,8 +63,7 @@ def _prepare(
         cfg.model.weights = str(weights)
     if not (sequence_dir / "velodyne").is_dir():
         raise InputError(sequence_dir, "not a KITTI sequence folder (no velodyne/ inside)")
-    inp = cfg.input
-    sequence = KittiSequence(sequence_dir, inp.labels, inp.predicted_dir, inp.elevation_correction_deg)
+    sequence = KittiSequence(sequence_dir, **cfg.input.reader_options())
     if sequence.gt_poses is None:
         raise InputError(
             sequence_dir, "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt)"

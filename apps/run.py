@@ -98,8 +98,7 @@ def run_slam(
         if not weights.is_file():
             raise InputError(weights, "weights file not found")
         cfg.model.weights = str(weights)
-    inp = cfg.input
-    sequence = open_sequence(sequence_dir, inp.labels, inp.predicted_dir, inp.elevation_correction_deg)
+    sequence = open_sequence(sequence_dir, **cfg.input.reader_options())
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
     mode = "labels" if sequence.has_labels and cfg.input.labels != "none" else "label-free objects"
     console.print(f"[bold]regrace-slam run[/] {sequence_dir} -> {out}  ({n} scans, {mode})")
@@ -205,10 +204,8 @@ def register(app: typer.Typer) -> None:
         poses = read_kitti_poses(run_dir / "poses_slam.txt")
         config_path = run_dir / "config.yaml"
         cfg = load_config(config_path if config_path.is_file() else None)
-        inp = cfg.input
-        sequence = open_sequence(
-            info["sequence_dir"], info["labels"], inp.predicted_dir, inp.elevation_correction_deg
-        )
+        options = {**cfg.input.reader_options(), "labels": info["labels"]}
+        sequence = open_sequence(info["sequence_dir"], **options)
         deskew = resolve_deskew(cfg, sequence.motion_compensated).submaps.deskew
         with _progress() as progress:
             task = progress.add_task("map", total=poses.shape[0], rate="", info="")

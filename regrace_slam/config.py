@@ -31,6 +31,14 @@ class InputConfig(Section):
         "the simulator models it), 0 for a plain folder of scans",
     )
 
+    def reader_options(self) -> dict:
+        """How to read a sequence: the keyword arguments of ``open_sequence`` and ``KittiSequence``."""
+        return {
+            "labels": self.labels,
+            "predicted_dir": self.predicted_dir,
+            "elevation_correction_deg": self.elevation_correction_deg,
+        }
+
 
 class OdometryConfig(Section):
     """KISS-ICP settings (its own defaults), and the grid its poses are snapped to."""

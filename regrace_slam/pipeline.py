@@ -151,8 +151,7 @@ class SlamPipeline:
         from regrace_slam.io.folder import open_sequence
 
         if isinstance(sequence, (str, Path)):
-            inp = self.cfg.input
-            sequence = open_sequence(sequence, inp.labels, inp.predicted_dir, inp.elevation_correction_deg)
+            sequence = open_sequence(sequence, **self.cfg.input.reader_options())
         n = len(sequence) if max_scans is None else min(len(sequence), max_scans)
         if n < 2:
             from regrace_slam.errors import InputError

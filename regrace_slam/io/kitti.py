@@ -149,6 +149,7 @@ class ScanSequence:
 
     scan_files: list[Path]
     motion_compensated: bool | None = None  # None: not known (``submaps.deskew`` then deskews)
+    elevation_correction_deg: float = 0.0  # added to each point's elevation as a scan is read
 
     def frame(self, index: int) -> Frame:
         raise NotImplementedError

@@ -137,8 +137,7 @@ def build_sequence_cache(
     fingerprint = cache_fingerprint(seq_dir, cfg)
     if index_fingerprint(cache_dir) == fingerprint:
         return read_index(cache_dir)
-    inp = cfg.input
-    sequence = KittiSequence(seq_dir, inp.labels, inp.predicted_dir, inp.elevation_correction_deg)
+    sequence = KittiSequence(seq_dir, **cfg.input.reader_options())
     if sequence.gt_poses is None:
         raise InputError(seq_dir, "training needs ground-truth poses (poses.txt or ../../poses/NAME.txt)")
     mode = "semantic" if sequence.has_labels else "labelfree"
