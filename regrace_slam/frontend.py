@@ -1,11 +1,14 @@
-"""The SLAM front-end: scans -> KISS-ICP odometry -> submap windows, in a process of its own.
+"""The SLAM front-end: scans -> KISS-ICP odometry -> submap windows, in processes of their own.
 
 KISS-ICP's Python bindings hold the GIL while they register a scan, so a thread running odometry
 stalls every other Python thread (measured here: a second thread got a quarter of a core while ICP
-ran). A separate process gives the loop stages the other core for real. The front-end sends each
-scan once with its pose and the windows it closed, over a bounded queue; the back-end process
-pre-aggregates the scans into voxels (which balances the two cores' work), assembles the windows and
-consumes them in order, so results do not depend on timing.
+ran). Separate processes give the loop stages the other core for real. Registration is the run's
+critical path, so whatever of the odometry does not depend on its state runs ahead of it in a reader
+process: reading each scan (with its elevation correction) and, without deskewing, KISS-ICP's range
+filter and voxel grids. The front-end registers and sends each scan once with its pose and the windows
+it closed, over a bounded queue; the back-end process pre-aggregates the scans into voxels (which
+balances the cores' work), assembles the windows and consumes them in order, so results do not depend
+on timing.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from regrace_slam.io.kitti import Frame
 from regrace_slam.submaps import PendingSubmap, ScanStore, SweepMotion, WindowTracker, buffer_scan
 
 QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each): lets odometry run two windows ahead
+READ_AHEAD = 8  # scans the reader prepares ahead of the registration
 
 
 @dataclass
@@ -33,11 +37,11 @@ class FrontendResult:
     """What the front-end hands over once every scan is through."""
 
     poses: np.ndarray  # (N, 4, 4) T_world_scan from KISS-ICP
-    seconds: dict[str, float]  # "odometry" (reading + ICP) and "submap" (voxel pre-aggregation)
+    seconds: dict[str, float]  # "odometry" (reading, preprocessing, ICP) and "submap" (voxel pre-aggregation)
 
 
 class FrontendError(RuntimeError):
-    """The front-end process died without reporting an error (killed, out of memory)."""
+    """A front-end process died without reporting an error (killed, out of memory)."""
 
 
 def _for_fusion(frame: Frame) -> Frame:
@@ -50,8 +54,40 @@ def _for_fusion(frame: Frame) -> Frame:
     )
 
 
-def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_q, scans_done) -> None:
-    """Body of the front-end process: every message goes through ``out_q`` in order."""
+def _send_error(out_q, err: BaseException) -> None:
+    try:
+        out_q.put(("error", err))
+    except Exception:  # an exception that does not pickle: send its text instead
+        out_q.put(("error", RuntimeError("".join(traceback.format_exception(err)))))
+
+
+def _reader_main(cfg: Config, sequence, n: int, out_q) -> None:
+    """Body of the reader process: each scan read and, when it can be, prepared for KISS-ICP
+    (``KissOdometry.prepare``), then sent with its seconds of work."""
+    from threadpoolctl import threadpool_limits
+
+    from regrace_slam.odometry import KissOdometry
+
+    try:
+        with threadpool_limits(limits=1):
+            # One thread: the reader fills the gaps the registration leaves, it must not compete
+            # with it. The preparation does not depend on the thread count.
+            prep = KissOdometry(cfg.odometry.model_copy(update={"max_num_threads": 1}))
+            for i in range(n):
+                t0 = time.perf_counter()
+                frame = sequence.frame(i)
+                work = prep.prepare(frame) if prep.prepares_alone else frame
+                fusion = _for_fusion(frame)
+                out_q.put(("scan", (i, fusion, work, time.perf_counter() - t0)))
+    except KeyboardInterrupt:
+        pass  # the parent sees the interrupt too and stops the run
+    except BaseException as err:  # handed down the chain to the parent, which re-raises it
+        _send_error(out_q, err)
+
+
+def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, scans_done) -> None:
+    """Body of the front-end process: scans come from the reader through ``in_q`` in order, every
+    message goes through ``out_q`` in order."""
     from threadpoolctl import threadpool_limits
 
     from regrace_slam.odometry import KissOdometry, OdometryCache
@@ -63,30 +99,35 @@ def _frontend_main(cfg: Config, sequence, n: int, cached_poses, cache_spec, out_
             tracker = WindowTracker(cfg.submaps)
             seconds = {"odometry": 0.0}
             for i in range(n):
+                kind, payload = in_q.get()
+                if kind == "error":
+                    out_q.put((kind, payload))
+                    return
+                _, fusion, work, read_seconds = payload
                 t0 = time.perf_counter()
-                frame = sequence.frame(i)
+                prepared = isinstance(work, tuple)
                 if i < cached_poses.shape[0]:
-                    odom.replay(frame, cached_poses[i])
                     pose = cached_poses[i]
+                    if prepared:
+                        odom.replay_prepared(work, pose)
+                    else:
+                        odom.replay(work, pose)
                 else:
-                    pose = odom.register(frame)
+                    pose = odom.register_prepared(work) if prepared else odom.register(work)
                     if odo_cache is not None and (i + 1) % 100 == 0:
                         odo_cache.save(odom.poses)
                 closed, keep_from = tracker.step(i, pose[:3, 3])
-                seconds["odometry"] += time.perf_counter() - t0
-                out_q.put(("scan", (i, _for_fusion(frame), pose, closed, keep_from)))
+                seconds["odometry"] += read_seconds + time.perf_counter() - t0
+                out_q.put(("scan", (i, fusion, pose, closed, keep_from)))
                 scans_done.value = i + 1
             if odo_cache is not None:
                 odo_cache.save(odom.poses)
             out_q.put(("scan", (-1, None, None, tracker.finish(), None)))
             out_q.put(("done", FrontendResult(np.asarray(odom.poses), seconds)))
     except KeyboardInterrupt:
-        pass  # the parent sees the interrupt too and stops the run
-    except BaseException as err:  # handed to the parent, which re-raises it
-        try:
-            out_q.put(("error", err))
-        except Exception:  # an exception that does not pickle: send its text instead
-            out_q.put(("error", RuntimeError("".join(traceback.format_exception(err)))))
+        pass
+    except BaseException as err:
+        _send_error(out_q, err)
 
 
 def _start_method() -> str:
@@ -105,16 +146,22 @@ class Frontend:
     def __init__(self, cfg: Config, sequence, n: int, cached_poses: np.ndarray, cache_spec=None):
         ctx = mp.get_context(_start_method())
         self._queue = ctx.Queue(maxsize=QUEUE_SCANS)
+        scans = ctx.Queue(maxsize=READ_AHEAD)
         self._store = ScanStore(cfg.submaps.voxel_m)
         self._motion = SweepMotion(cfg.submaps.deskew)
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
-        self._process = ctx.Process(
-            target=_frontend_main,
-            args=(cfg, sequence, n, cached_poses, cache_spec, self._queue, self._scans_done),
-            name="regrace-frontend",
-            daemon=True,
-        )
+        self._processes = [
+            ctx.Process(
+                target=_reader_main, args=(cfg, sequence, n, scans), name="regrace-reader", daemon=True
+            ),
+            ctx.Process(
+                target=_frontend_main,
+                args=(cfg, n, cached_poses, cache_spec, scans, self._queue, self._scans_done),
+                name="regrace-frontend",
+                daemon=True,
+            ),
+        ]
         self.result: FrontendResult | None = None
 
     @property
@@ -122,13 +169,15 @@ class Frontend:
         return int(self._scans_done.value)
 
     def __enter__(self) -> Frontend:
-        self._process.start()
+        for process in self._processes:
+            process.start()
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._process.is_alive():
-            self._process.terminate()
-        self._process.join()
+        for process in self._processes:
+            if process.is_alive():
+                process.terminate()
+            process.join()
 
     def submaps(self) -> Iterator[PendingSubmap]:
         """The closed windows in order; raises the front-end's error if it failed."""
@@ -136,10 +185,14 @@ class Frontend:
             try:
                 kind, payload = self._queue.get(timeout=1.0)
             except queue.Empty:
-                if not self._process.is_alive():
-                    raise FrontendError(
-                        f"the odometry process exited (code {self._process.exitcode}) before finishing"
-                    ) from None
+                for process in self._processes:
+                    # The reader may exit once it has sent every scan; the front-end only after
+                    # "done", which would then be waiting in the queue.
+                    finished = process.name == "regrace-reader" and process.exitcode == 0
+                    if not process.is_alive() and not finished:
+                        raise FrontendError(
+                            f"the {process.name} process exited (code {process.exitcode}) before finishing"
+                        ) from None
                 continue
             if kind == "scan":
                 i, frame, pose, closed, keep_from = payload

@@ -46,9 +46,7 @@ class KissOdometry:
     def register(self, frame: Frame, timestamps: np.ndarray | None = None) -> np.ndarray:
         """KISS-ICP's ``register_frame``, step by step, so that the pose is snapped (see
         ``OdometryConfig.snap_m``) before it updates the local map and the motion model."""
-        source, downsampled = self._preprocess(frame, timestamps)
-        pose = self._align(source)
-        return self._advance(downsampled, snap_pose(pose, self.cfg.snap_m, self.cfg.snap_rad))
+        return self.register_prepared(self._preprocess(frame, timestamps))
 
     def replay(self, frame: Frame, pose: np.ndarray, timestamps: np.ndarray | None = None) -> None:
         """Advance the state as ``register`` would have, but with a known (cached) pose and no ICP.
@@ -56,8 +54,30 @@ class KissOdometry:
         KISS-ICP's state after a scan (local map, adaptive threshold, constant-velocity model)
         depends only on the scans and the poses found for them, so replaying a cached prefix puts
         the odometry exactly where the interrupted run was."""
-        _, downsampled = self._preprocess(frame, timestamps)
-        self._advance(downsampled, np.asarray(pose, dtype=np.float64))
+        self.replay_prepared(self._preprocess(frame, timestamps), pose)
+
+    @property
+    def prepares_alone(self) -> bool:
+        """Whether ``prepare`` is allowed: without deskewing, KISS-ICP's preprocessing (range filter,
+        the two voxel grids) does not depend on the odometry's state, so another process can run it
+        ahead of the registration."""
+        return not self.cfg.deskew
+
+    def prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+        """(source, downsampled) of a scan for ``register_prepared``; only when ``prepares_alone``."""
+        if not self.prepares_alone:
+            raise ValueError("with odometry.deskew on, preprocessing depends on the motion so far")
+        return self._preprocess(frame, None)
+
+    def register_prepared(self, prepared: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """``register`` of a scan already through ``prepare`` (same result)."""
+        source, downsampled = prepared
+        pose = self._align(source)
+        return self._advance(downsampled, snap_pose(pose, self.cfg.snap_m, self.cfg.snap_rad))
+
+    def replay_prepared(self, prepared: tuple[np.ndarray, np.ndarray], pose: np.ndarray) -> None:
+        """``replay`` of a scan already through ``prepare``."""
+        self._advance(prepared[1], np.asarray(pose, dtype=np.float64))
 
     def _preprocess(self, frame: Frame, timestamps: np.ndarray | None):
         icp = self._icp

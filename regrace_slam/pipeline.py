@@ -1,8 +1,9 @@
 """The SLAM job: a sequence streams through odometry, submaps, objects, descriptors, loop detection,
 registration and the iSAM2 pose graph; optimized poses are written back to the submaps and every scan.
 
-Two processes share the work (both cores): the front-end (``frontend``) reads scans, runs KISS-ICP
-and buffers submap windows; this one fuses closed windows and runs the loop stages and the back-end.
+Three processes share the work (both cores): a reader and the front-end (``frontend``) read scans,
+run KISS-ICP and decide the submap windows; this one buffers the scans, fuses closed windows and runs
+the loop stages and the back-end.
 Results do not depend on timing: submaps are consumed strictly in order.
 """
 

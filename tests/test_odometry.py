@@ -96,3 +96,18 @@ def test_snapped_pose_stays_within_its_grid():
         nudged = T.copy()
         nudged[:3, 3] += 3e-14
         np.testing.assert_array_equal(snap_pose(nudged, 1e-5, 1e-7)[:3, 3], snapped[:3, 3])
+
+
+def test_preparing_in_another_process_changes_nothing(tmp_path, kitti_dir):
+    """The pipeline's reader process runs ``prepare`` on one thread ahead of the registration: the
+    poses must be exactly those of ``register``, and deskewing (state-dependent) must refuse it."""
+    seq = KittiSequence(make_kitti_sequence(tmp_path, [0, 1, 2, 3], kitti_dir))
+    cfg = OdometryConfig()
+    whole = KissOdometry(cfg)
+    reader = KissOdometry(cfg.model_copy(update={"max_num_threads": 1}))
+    split = KissOdometry(cfg)
+    for i in range(len(seq)):
+        frame = seq.frame(i)
+        np.testing.assert_array_equal(split.register_prepared(reader.prepare(frame)), whole.register(frame))
+    with pytest.raises(ValueError, match="deskew"):
+        KissOdometry(OdometryConfig(deskew=True)).prepare(seq.frame(0))
