@@ -6,6 +6,10 @@ counted on a copy of each registration by chaining single-iteration calls from t
 guess until the step is under KISS-ICP's convergence criterion, so the run itself is untouched.
 
     .venv/bin/python benchmarks/bench_odometry.py SEQUENCE_DIR [--scans 150] [--no-iterations]
+
+``--all-cores`` instead runs KISS-ICP as the pipeline's front-end configures it (thread pool on every
+core), reading included, and prints its end-to-end rate and CPU: the ceiling of a full SLAM run, whose
+loop stages can only add to it.
 """
 
 from __future__ import annotations
@@ -41,12 +45,34 @@ def count_iterations(odom: KissOdometry, source: np.ndarray, one_step, criterion
     return cap
 
 
+def all_cores(sequence: str, scans: int) -> None:
+    cfg = preset_config("cpu")
+    seq = open_sequence(sequence, **cfg.input.reader_options())
+    n = min(scans, len(seq))
+    odom = KissOdometry(cfg.odometry)
+    ticks0, stolen0 = cpu_ticks()
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    for i in range(n):
+        odom.register(seq.frame(i))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    ticks1, stolen1 = cpu_ticks()
+    steal = (stolen1 - stolen0) / max(ticks1 - ticks0, 1)
+    print(
+        f"KISS-ICP on the thread pool, {n} scans, reading included: {n / wall:.2f} scans/s "
+        f"({wall:.0f} s), {1e3 * cpu / n:.0f} ms of CPU a scan, {100 * steal:.0f} % of the CPU stolen"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sequence")
     ap.add_argument("--scans", type=int, default=150)
     ap.add_argument("--no-iterations", action="store_true", help="skip counting ICP iterations")
+    ap.add_argument("--all-cores", action="store_true", help="end-to-end rate on the thread pool")
     args = ap.parse_args()
+    if args.all_cores:
+        all_cores(args.sequence, args.scans)
+        return
 
     from kiss_icp.registration import Registration
 
