@@ -151,17 +151,16 @@ class Frontend:
         self._motion = SweepMotion(cfg.submaps.deskew)
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
-        self._processes = [
-            ctx.Process(
-                target=_reader_main, args=(cfg, sequence, n, scans), name="regrace-reader", daemon=True
-            ),
-            ctx.Process(
-                target=_frontend_main,
-                args=(cfg, n, cached_poses, cache_spec, scans, self._queue, self._scans_done),
-                name="regrace-frontend",
-                daemon=True,
-            ),
-        ]
+        self._reader = ctx.Process(
+            target=_reader_main, args=(cfg, sequence, n, scans), name="regrace-reader", daemon=True
+        )
+        odometry = ctx.Process(
+            target=_frontend_main,
+            args=(cfg, n, cached_poses, cache_spec, scans, self._queue, self._scans_done),
+            name="regrace-frontend",
+            daemon=True,
+        )
+        self._processes = (self._reader, odometry)
         self.result: FrontendResult | None = None
 
     @property
@@ -188,7 +187,7 @@ class Frontend:
                 for process in self._processes:
                     # The reader may exit once it has sent every scan; the front-end only after
                     # "done", which would then be waiting in the queue.
-                    finished = process.name == "regrace-reader" and process.exitcode == 0
+                    finished = process is self._reader and process.exitcode == 0
                     if not process.is_alive() and not finished:
                         raise FrontendError(
                             f"the {process.name} process exited (code {process.exitcode}) before finishing"
