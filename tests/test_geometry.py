@@ -1,4 +1,4 @@
-"""Deskewing: the firing-order convention and the exact constant-velocity correction."""
+"""Geometry helpers: the deskewing firing-order convention and its exact correction; norms."""
 
 import gtsam
 import numpy as np
@@ -56,3 +56,12 @@ def test_a_moving_sweep_of_a_wall_is_undistorted():
     fixed_error = np.linalg.norm(deskew_points(observed, motion) - truth, axis=1).max()
     assert raw_error > 0.3, "the sweep is distorted by tens of centimetres"
     assert fixed_error < 1e-4  # float32 points
+
+
+def test_norms3_equals_numpy_norm_bit_for_bit():
+    from regrace_slam.geometry import norms3
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(50, 7, 3)) * 10.0 ** rng.integers(-6, 6, (50, 7, 1))
+    np.testing.assert_array_equal(norms3(v), np.linalg.norm(v, axis=-1))
+    np.testing.assert_array_equal(norms3(v.astype(np.float32)), np.linalg.norm(v.astype(np.float32), axis=-1))

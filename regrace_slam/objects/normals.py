@@ -19,13 +19,15 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from regrace_slam.geometry import norms3
+
 
 def weighted_covariances(queries: np.ndarray, neighbours: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """(Q, 3, 3) distance-weighted covariances of ``neighbours`` (Q, k, 3) about ``queries`` (Q, 3).
 
     ``valid`` (Q, k) masks missing neighbours (objects with fewer than k points)."""
     offsets = neighbours - queries[:, None, :]
-    dist = np.linalg.norm(offsets, axis=2)
+    dist = norms3(offsets)
     dist = np.where(valid, dist, 0.0)
     d_max = dist.max(axis=1, keepdims=True)
     weights = np.where(valid, d_max - dist, 0.0)
@@ -48,15 +50,11 @@ def flat_objects(
     """(M,) True for objects whose RMS thickness is under ``ratio`` times their RMS middle width.
 
     ``local_points`` are relative to each object's centre (mean)."""
-    outer = local_points[:, :, None] * local_points[:, None, :]
-    cov = np.stack(
-        [
-            np.bincount(point_object, weights=outer[:, i, j], minlength=n_objects)
-            for i in range(3)
-            for j in range(3)
-        ],
-        axis=1,
-    ).reshape(n_objects, 3, 3)
+    cov = np.empty((n_objects, 3, 3))
+    for i in range(3):  # the six distinct entries; the matrix is symmetric
+        for j in range(i, 3):
+            products = local_points[:, i] * local_points[:, j]
+            cov[:, i, j] = cov[:, j, i] = np.bincount(point_object, weights=products, minlength=n_objects)
     counts = np.maximum(np.bincount(point_object, minlength=n_objects), 1)
     eig = np.linalg.eigvalsh(cov / counts[:, None, None])
     return eig[:, 0] < ratio**2 * eig[:, 1]
@@ -88,7 +86,7 @@ def object_normals(
     # Local coordinates (about each object's centre) keep the shifted values small and exact enough.
     local_points = object_points - centres[point_object]
     local_queries = queries - centres[query_object]
-    radius = float(np.linalg.norm(local_points, axis=1).max()) + 1.0
+    radius = float(norms3(local_points).max()) + 1.0
     # Objects sit 5 radii apart: within-object distances are <= 2 radii, cross-object ones >= 3.
     shift = np.zeros((centres.shape[0], 3))
     shift[:, 0] = np.arange(centres.shape[0]) * 5.0 * radius

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
 MAX_FPS_RATIO = 8
 
@@ -23,13 +22,18 @@ def farthest_point_indices(points: np.ndarray, n_samples: int) -> np.ndarray:
     n = points.shape[0]
     if n <= n_samples:
         return np.arange(n, dtype=np.int64)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    chosen = np.asarray(cloud.farthest_point_down_sample(n_samples, 0).points)
-    # open3d returns the chosen points themselves (exact copies, in index order): find their indices.
-    dist, idx = cKDTree(points).query(chosen)
-    if dist.max() > 0:
+    xyz = np.asarray(points, dtype=np.float64)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    # open3d returns the chosen points, not their indices; their normals come along, so each point
+    # carries its index as one (exact in float64), which is cheaper than searching for the points.
+    index = np.zeros((n, 3))
+    index[:, 0] = np.arange(n)
+    cloud.normals = o3d.utility.Vector3dVector(index)
+    chosen = cloud.farthest_point_down_sample(n_samples, 0)
+    idx = np.asarray(chosen.normals)[:, 0].astype(np.int64)
+    if not np.array_equal(xyz[idx], np.asarray(chosen.points)):
         raise RuntimeError("farthest point sampling returned a point that is not in the input")
-    return np.sort(idx.astype(np.int64))
+    return np.sort(idx)
 
 
 def sample_indices(points: np.ndarray, n_samples: int) -> np.ndarray:

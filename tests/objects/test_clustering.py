@@ -84,3 +84,40 @@ def test_cell_shortcut_is_exact_across_gaps_near_eps(gap):
     ours = _cell_components(pts, 0.5)
     assert same_partition(ours, ref)
     assert same_partition(ours, DBSCAN(eps=0.5, min_samples=2).fit_predict(pts))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_cell_shortcut_is_exact_on_slanted_surfaces_and_clutter(seed):
+    """Voxelized slanted planes (cells touch only along edges and corners), thin poles a little
+    under or over eps from them, and scattered points: the shortcuts (neighbour links, the pair
+    search on cells near another component) change nothing."""
+    from regrace_slam.objects.clustering import _cell_components, _point_components
+
+    rng = np.random.default_rng(seed)
+    parts = []
+    for _ in range(6):
+        u, v = np.linalg.qr(rng.normal(size=(3, 3)))[0][:, :2].T
+        g = np.mgrid[0:60, 0:40].reshape(2, -1).T * 0.1
+        plane = rng.random(3) * 15 + g[:, :1] * u + g[:, 1:] * v
+        parts.append(np.round(plane / 0.1) * 0.1 + rng.normal(0, 0.005, plane.shape))
+    for _ in range(8):
+        base = rng.random(3) * 15
+        parts.append(base + np.c_[np.zeros((40, 2)), np.arange(40) * 0.1] + rng.normal(0, 0.01, (40, 3)))
+    parts.append(rng.random((400, 3)) * 15)
+    pts = np.concatenate(parts)
+    assert same_partition(_cell_components(pts, 0.5), _point_components(pts, 0.5))
+
+
+def test_cells_far_from_other_components_are_left_out_of_the_pair_search():
+    from regrace_slam.objects.clustering import KEY_BITS, _cells_near_other_components
+
+    def key(x, y, z):
+        return (x << 2 * KEY_BITS) | (y << KEY_BITS) | z
+
+    # Component 0: a row of cells x = 0..39; component 1: one cell next to x = 39; component 2 far off.
+    keys = np.array([key(x, 5, 5) for x in range(40)] + [key(41, 5, 5), key(200, 200, 200)])
+    comp = np.array([0] * 40 + [1, 2])
+    order = np.argsort(keys)
+    near = set(order[_cells_near_other_components(keys[order], comp[order], 4)].tolist())
+    assert {39, 40} <= near  # the cells that may link
+    assert 0 not in near and 41 not in near  # far from any other component
