@@ -60,21 +60,41 @@ class ClassCells:
     def num_voxels(self) -> int:
         return int(self.voxel_of[-1]) + 1 if len(self) else 0
 
-    def voxel_centres(self) -> np.ndarray:
-        """(V, 3) float32 weighted mean position of each voxel."""
+    def voxel_weights(self) -> np.ndarray:
+        """(V,) float64 total weight of each voxel."""
+        return np.bincount(self.voxel_of, self.weights, self.num_voxels)
+
+    def voxel_centres(self, total: np.ndarray | None = None) -> np.ndarray:
+        """(V, 3) float32 weighted mean position of each voxel (``total``: ``voxel_weights()``)."""
         v = self.num_voxels
-        total = np.bincount(self.voxel_of, self.weights, v)
+        total = self.voxel_weights() if total is None else total
         out = np.empty((v, 3), dtype=np.float32)
         for j in range(3):
             out[:, j] = np.bincount(self.voxel_of, self.xyz[j] * self.weights, v) / total
         return out
 
-    def voxel_probabilities(self) -> np.ndarray:
+    def group_probabilities(self, total: np.ndarray | None = None) -> np.ndarray:
+        """(G,) float32 probability of each group's class in its voxel."""
+        total = self.voxel_weights() if total is None else total
+        return (self.weights / total[self.voxel_of]).astype(np.float32)
+
+    def voxel_probabilities(self, group_probabilities: np.ndarray | None = None) -> np.ndarray:
         """(V, NUM_CLASSES) float32 class probabilities of each voxel."""
-        total = np.bincount(self.voxel_of, self.weights, self.num_voxels)
+        p = self.group_probabilities() if group_probabilities is None else group_probabilities
         out = np.zeros((self.num_voxels, NUM_CLASSES), dtype=np.float32)
-        out[self.voxel_of, self.classes] = self.weights / total[self.voxel_of]
+        out[self.voxel_of, self.classes] = p
         return out
+
+    def voxel_classes(self, group_probabilities: np.ndarray | None = None) -> np.ndarray:
+        """(V,) learning index of each voxel's most probable class: ``voxel_probabilities().argmax(1)``
+        (ties to the lower class), from the groups alone instead of the dense (V, NUM_CLASSES) array."""
+        p = self.group_probabilities() if group_probabilities is None else group_probabilities
+        starts = np.flatnonzero(_run_starts(self.voxel_of))
+        best = np.maximum.reduceat(p, starts)
+        at_best = np.flatnonzero(p == best[self.voxel_of])
+        # Groups are sorted by class within a voxel: the first at the maximum is argmax's pick.
+        first = at_best[_run_starts(self.voxel_of[at_best])]
+        return np.where(best > 0, self.classes[first], 0).astype(np.int64)
 
 
 def _sorted_keys(xyz: np.ndarray, classes: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +106,8 @@ def _sorted_keys(xyz: np.ndarray, classes: np.ndarray, voxel: float) -> tuple[np
     key = np.zeros(n, dtype=np.int64)
     key_bits = CLASS_BITS
     for j in range(3):
-        k = np.floor(xyz[j] * (1.0 / voxel)).astype(np.int64)
+        scaled = xyz[j] * (1.0 / voxel)
+        k = np.floor(scaled, out=scaled).astype(np.int64)
         k -= k.min()
         bits = int(k.max()).bit_length()
         key_bits += bits
@@ -380,16 +401,17 @@ def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[BufferedScan], 
         np.concatenate([s.cells.weights for s in scans]),
         voxel_m,
     )
-    probabilities = cells.voxel_probabilities()
+    total = cells.voxel_weights()
+    group_probabilities = cells.group_probabilities(total)
     return Submap(
         id=submap_id,
         scan_ids=np.asarray(scan_ids, dtype=np.int64),
         anchor_scan=int(scan_ids[mid]),
         pose=anchor_pose.copy(),
         timestamp=scans[mid].timestamp,
-        points=cells.voxel_centres(),
-        probabilities=probabilities,
-        labels=index_to_raw(probabilities.argmax(axis=1)),
+        points=cells.voxel_centres(total),
+        probabilities=cells.voxel_probabilities(group_probabilities),
+        labels=index_to_raw(cells.voxel_classes(group_probabilities)),
     )
 
 

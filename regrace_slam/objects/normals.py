@@ -28,13 +28,19 @@ def weighted_covariances(queries: np.ndarray, neighbours: np.ndarray, valid: np.
     ``valid`` (Q, k) masks missing neighbours (objects with fewer than k points)."""
     offsets = neighbours - queries[:, None, :]
     dist = norms3(offsets)
-    dist = np.where(valid, dist, 0.0)
-    d_max = dist.max(axis=1, keepdims=True)
-    weights = np.where(valid, d_max - dist, 0.0)
+    complete = bool(valid.all())  # the usual case: the masking below would change nothing
+    if not complete:
+        dist = np.where(valid, dist, 0.0)
+    weights = dist.max(axis=1, keepdims=True) - dist
+    if not complete:
+        weights = np.where(valid, weights, 0.0)
     total = weights.sum(axis=1, keepdims=True)
-    # All neighbours at one distance (or a lone point): fall back to equal weights.
-    uniform = valid / np.maximum(valid.sum(axis=1, keepdims=True), 1)
-    weights = np.where(total > 0, weights / np.where(total > 0, total, 1.0), uniform)
+    positive = total > 0
+    if positive.all():
+        weights /= total
+    else:  # all neighbours at one distance (or a lone point): equal weights
+        uniform = valid / np.maximum(valid.sum(axis=1, keepdims=True), 1)
+        weights = np.where(positive, weights / np.where(positive, total, 1.0), uniform)
     return np.matmul((offsets * weights[:, :, None]).transpose(0, 2, 1), offsets)
 
 
