@@ -125,6 +125,26 @@ def test_aggregation_matches_a_plain_group_by(spread_m):
     assert np.all(np.diff(key) >= 0) and np.array_equal(np.sort(perm), np.arange(n))
 
 
+@pytest.mark.parametrize("soft", [False, True])
+def test_voxel_classes_are_the_argmax_of_the_probabilities(soft):
+    """Hard votes tie often (two points of two classes in a voxel: the lower class wins, as with
+    argmax); soft votes exercise float32 rounding of the probabilities."""
+    from regrace_slam.submaps import aggregate, frame_votes
+
+    rng = np.random.default_rng(2)
+    n = 4000
+    points = rng.uniform(0, 3, (n, 3))
+    classes = rng.integers(0, 6, n)
+    probs = rng.dirichlet(np.ones(20) * 0.3, n).astype(np.float32) if soft else None
+    cells = aggregate(*frame_votes(points, classes, probs), 0.25)
+    dense = cells.voxel_probabilities()
+    if not soft:
+        assert (np.sort(dense, axis=1)[:, -1] == np.sort(dense, axis=1)[:, -2]).any()  # ties exist
+    np.testing.assert_array_equal(cells.voxel_classes(), dense.argmax(axis=1))
+    empty = aggregate(np.zeros((3, 0)), np.zeros(0, np.int64), np.zeros(0), 0.25)
+    assert empty.voxel_classes().shape == (0,)
+
+
 def test_sweep_motion_is_the_step_from_the_previous_scan_only():
     from regrace_slam.submaps import SweepMotion
 
