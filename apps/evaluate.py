@@ -66,7 +66,8 @@ def _prepare(
     sequence = KittiSequence(sequence_dir, **cfg.input.reader_options())
     if sequence.gt_poses is None:
         raise InputError(
-            sequence_dir, "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt)"
+            sequence_dir,
+            "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt) and calib.txt",
         )
     describer = Describer(load_model(cfg.model))
     task = progress.add_task("submaps", total=len(sequence))

@@ -161,13 +161,17 @@ def test_killed_run_resumes_to_the_same_result(run_dir, tiny, weights, tmp_path)
     assert np.abs(a - b).max() < 1e-6
 
 
-def test_folder_of_bare_scans_runs(tiny, weights, tmp_path):
-    bare = tmp_path / "scans"
-    bare.mkdir()
+@pytest.mark.parametrize("layout", ["plain", "velodyne"])
+def test_folder_of_bare_scans_runs(tiny, weights, tmp_path, layout):
+    """A plain folder of scans, and KITTI's velodyne download alone (SEQ/velodyne/ with no
+    calib.txt, times.txt, poses or labels)."""
+    seq = tmp_path / "scans"
+    bare = seq / "velodyne" if layout == "velodyne" else seq
+    bare.mkdir(parents=True)
     for f in sorted((tiny / "velodyne").glob("*.bin"))[:40]:
         (bare / f.name).symlink_to(f)
     res = _cli(
-        "run", str(bare), "--out", str(tmp_path / "out"), "--weights", str(weights), "--no-map", timeout=900
+        "run", str(seq), "--out", str(tmp_path / "out"), "--weights", str(weights), "--no-map", timeout=900
     )
     assert res.returncode == 0, res.stderr[-3000:]
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())

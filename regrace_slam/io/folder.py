@@ -11,9 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.errors import InputError
-from regrace_slam.io.kitti import Frame, InputWarning, KittiSequence, ScanSequence
-
-SCAN_PERIOD_S = 0.1  # timestamps of a folder without times.txt: a 10 Hz sensor
+from regrace_slam.io.kitti import SCAN_PERIOD_S, Frame, InputWarning, KittiSequence, ScanSequence
 
 
 class FolderSequence(ScanSequence):

@@ -20,6 +20,8 @@ from regrace_slam.errors import InputError
 from regrace_slam.io.trajectory import read_kitti_poses
 from regrace_slam.semantics import NUM_CLASSES
 
+SCAN_PERIOD_S = 0.1  # timestamps of a sequence without times.txt: a 10 Hz sensor
+
 
 class InputWarning(UserWarning):
     """Recoverable problems in input data (e.g. non-finite points that were dropped)."""
@@ -201,17 +203,31 @@ class KittiSequence(ScanSequence):
             KITTI_ELEVATION_BIAS_DEG if elevation_correction_deg is None else float(elevation_correction_deg)
         )
 
-        self.calib = read_calib(calib_file or self.root / "calib.txt")
+        # KITTI's velodyne download comes without calib.txt and times.txt (they ship apart): a
+        # sequence runs without them, in the LiDAR frame at 10 Hz. Files named explicitly must exist.
+        calib_path = Path(calib_file or self.root / "calib.txt")
+        self.calib = read_calib(calib_path) if calib_file or calib_path.is_file() else None
         times_path = Path(times_file or self.root / "times.txt")
-        times = read_times(times_path)
-        if times.size <= self.frame_ids.max():
-            raise InputError(
-                times_path, f"{times.size} timestamps for scans up to frame {self.frame_ids.max()}"
-            )
-        self.times = times[self.frame_ids]
+        if times_file or times_path.is_file():
+            times = read_times(times_path)
+            if times.size <= self.frame_ids.max():
+                raise InputError(
+                    times_path, f"{times.size} timestamps for scans up to frame {self.frame_ids.max()}"
+                )
+            self.times = times[self.frame_ids]
+        else:
+            self.times = self.frame_ids * SCAN_PERIOD_S
 
         self.poses_file = self._find_poses(poses_file)
         self.gt_poses: np.ndarray | None = None
+        if self.poses_file is not None and self.calib is None:
+            warnings.warn(
+                f"{self.poses_file}: ground-truth poses are in the camera frame and there is no "
+                f"{calib_path.name} to bring them into the LiDAR frame; running without ground truth",
+                InputWarning,
+                stacklevel=2,
+            )
+            self.poses_file = None
         if self.poses_file is not None:
             cam = read_kitti_poses(self.poses_file)
             if cam.shape[0] <= self.frame_ids.max():

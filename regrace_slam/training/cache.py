@@ -139,7 +139,9 @@ def build_sequence_cache(
         return read_index(cache_dir)
     sequence = KittiSequence(seq_dir, **cfg.input.reader_options())
     if sequence.gt_poses is None:
-        raise InputError(seq_dir, "training needs ground-truth poses (poses.txt or ../../poses/NAME.txt)")
+        raise InputError(
+            seq_dir, "training needs ground-truth poses (poses.txt or ../../poses/NAME.txt) and calib.txt"
+        )
     mode = "semantic" if sequence.has_labels else "labelfree"
     objects = ObjectCache(cache_dir / OBJECTS_DIR, cfg.objects, mode)
     submap_cfg = cfg.submaps.model_copy(update={"stride_m": cfg.training.submap_stride_m})

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -68,22 +70,37 @@ def test_label_count_differs_from_points(seq):
     assert "000002.label" in msg and "10 labels for 2000 points" in msg
 
 
-@pytest.mark.parametrize("content", [None, "P0: 1 2 3\n", "Tr: 1 2 3\n", "Tr: " + "x " * 12 + "\n"])
-def test_missing_or_malformed_calib(seq, content):
-    if content is None:
-        (seq / "calib.txt").unlink()
-    else:
-        (seq / "calib.txt").write_text(content)
+@pytest.mark.parametrize("content", ["P0: 1 2 3\n", "Tr: 1 2 3\n", "Tr: " + "x " * 12 + "\n"])
+def test_malformed_calib(seq, content):
+    (seq / "calib.txt").write_text(content)
     assert "calib.txt" in _error(KittiSequence, seq)
 
 
-@pytest.mark.parametrize("content", [None, "0.0\nabc\n", "0.0\n"])
-def test_missing_malformed_or_short_times(seq, content):
-    if content is None:
-        (seq / "times.txt").unlink()
-    else:
-        (seq / "times.txt").write_text(content)
+@pytest.mark.parametrize("content", ["0.0\nabc\n", "0.0\n"])
+def test_malformed_or_short_times(seq, content):
+    (seq / "times.txt").write_text(content)
     assert "times.txt" in _error(KittiSequence, seq)
+
+
+def test_velodyne_folder_alone_runs_in_the_lidar_frame_at_10_hz(seq):
+    """KITTI's velodyne download has no calib.txt or times.txt: scans still read, timestamps are
+    10 Hz, and ground truth (camera-frame poses) is dropped with a warning, as it cannot be converted."""
+    (seq / "calib.txt").unlink()
+    (seq / "times.txt").unlink()
+    with pytest.warns(InputWarning, match="poses.txt.*no calib.txt"):
+        s = KittiSequence(seq)
+    assert s.calib is None and s.gt_poses is None and s.poses_file is None
+    np.testing.assert_allclose(s.times, [0.0, 0.1, 0.2])
+    assert s.frame(2).points.shape == (2000, 3)
+    (seq / "poses.txt").unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert KittiSequence(seq).gt_poses is None
+
+
+def test_explicit_calib_or_times_file_must_exist(seq, tmp_path):
+    assert "calib" in _error(KittiSequence, seq, calib_file=tmp_path / "calib.txt")
+    assert "timestamps" in _error(KittiSequence, seq, times_file=tmp_path / "times.txt")
 
 
 def test_malformed_poses(seq):
