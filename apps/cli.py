@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import importlib
 import sys
+import warnings
 
 import typer
 from rich.console import Console
 
 from regrace_slam.errors import InputError
+from regrace_slam.io.kitti import InputWarning
 
 app = typer.Typer(
     name="regrace-slam",
@@ -39,7 +41,19 @@ for _module in COMMAND_MODULES:
 err_console = Console(stderr=True)
 
 
+def _show_input_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Recoverable input problems as one line each, like errors; other warnings as Python shows them."""
+    if issubclass(category, InputWarning):
+        err_console.print(f"[bold yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_default_showwarning = warnings.showwarning
+
+
 def main() -> None:
+    warnings.showwarning = _show_input_warning
     try:
         app(standalone_mode=False)
     except InputError as err:

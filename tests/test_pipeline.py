@@ -164,16 +164,20 @@ def test_killed_run_resumes_to_the_same_result(run_dir, tiny, weights, tmp_path)
 @pytest.mark.parametrize("layout", ["plain", "velodyne"])
 def test_folder_of_bare_scans_runs(tiny, weights, tmp_path, layout):
     """A plain folder of scans, and KITTI's velodyne download alone (SEQ/velodyne/ with no
-    calib.txt, times.txt, poses or labels)."""
+    calib.txt, times.txt or labels; its camera-frame poses cannot be used without calib.txt)."""
     seq = tmp_path / "scans"
     bare = seq / "velodyne" if layout == "velodyne" else seq
     bare.mkdir(parents=True)
     for f in sorted((tiny / "velodyne").glob("*.bin"))[:40]:
         (bare / f.name).symlink_to(f)
+    if layout == "velodyne":
+        (seq / "poses.txt").symlink_to(tiny / "poses.txt")
     res = _cli(
         "run", str(seq), "--out", str(tmp_path / "out"), "--weights", str(weights), "--no-map", timeout=900
     )
     assert res.returncode == 0, res.stderr[-3000:]
+    if layout == "velodyne":
+        assert "warning:" in res.stderr and "no calib.txt" in res.stderr and "Traceback" not in res.stderr
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["odometry"]["ate_rmse_m"] is None and metrics["loops"]["true"] is None
     assert metrics["scans"] == 40
