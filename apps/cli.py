@@ -39,6 +39,7 @@ for _module in COMMAND_MODULES:
     importlib.import_module(_module).register(app)
 
 err_console = Console(stderr=True)
+_default_showwarning = warnings.showwarning
 
 
 def _show_input_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -47,9 +48,6 @@ def _show_input_warning(message, category, filename, lineno, file=None, line=Non
         err_console.print(f"[bold yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
     else:
         _default_showwarning(message, category, filename, lineno, file, line)
-
-
-_default_showwarning = warnings.showwarning
 
 
 def main() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -60,35 +61,34 @@ class ClassCells:
     def num_voxels(self) -> int:
         return int(self.voxel_of[-1]) + 1 if len(self) else 0
 
+    @cached_property
     def voxel_weights(self) -> np.ndarray:
         """(V,) float64 total weight of each voxel."""
         return np.bincount(self.voxel_of, self.weights, self.num_voxels)
 
-    def voxel_centres(self, total: np.ndarray | None = None) -> np.ndarray:
-        """(V, 3) float32 weighted mean position of each voxel (``total``: ``voxel_weights()``)."""
+    @cached_property
+    def group_probabilities(self) -> np.ndarray:
+        """(G,) float32 probability of each group's class in its voxel."""
+        return (self.weights / self.voxel_weights[self.voxel_of]).astype(np.float32)
+
+    def voxel_centres(self) -> np.ndarray:
+        """(V, 3) float32 weighted mean position of each voxel."""
         v = self.num_voxels
-        total = self.voxel_weights() if total is None else total
         out = np.empty((v, 3), dtype=np.float32)
         for j in range(3):
-            out[:, j] = np.bincount(self.voxel_of, self.xyz[j] * self.weights, v) / total
+            out[:, j] = np.bincount(self.voxel_of, self.xyz[j] * self.weights, v) / self.voxel_weights
         return out
 
-    def group_probabilities(self, total: np.ndarray | None = None) -> np.ndarray:
-        """(G,) float32 probability of each group's class in its voxel."""
-        total = self.voxel_weights() if total is None else total
-        return (self.weights / total[self.voxel_of]).astype(np.float32)
-
-    def voxel_probabilities(self, group_probabilities: np.ndarray | None = None) -> np.ndarray:
+    def voxel_probabilities(self) -> np.ndarray:
         """(V, NUM_CLASSES) float32 class probabilities of each voxel."""
-        p = self.group_probabilities() if group_probabilities is None else group_probabilities
         out = np.zeros((self.num_voxels, NUM_CLASSES), dtype=np.float32)
-        out[self.voxel_of, self.classes] = p
+        out[self.voxel_of, self.classes] = self.group_probabilities
         return out
 
-    def voxel_classes(self, group_probabilities: np.ndarray | None = None) -> np.ndarray:
+    def voxel_classes(self) -> np.ndarray:
         """(V,) learning index of each voxel's most probable class: ``voxel_probabilities().argmax(1)``
         (ties to the lower class), from the groups alone instead of the dense (V, NUM_CLASSES) array."""
-        p = self.group_probabilities() if group_probabilities is None else group_probabilities
+        p = self.group_probabilities
         starts = np.flatnonzero(_run_starts(self.voxel_of))
         best = np.maximum.reduceat(p, starts)
         at_best = np.flatnonzero(p == best[self.voxel_of])
@@ -401,17 +401,15 @@ def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[BufferedScan], 
         np.concatenate([s.cells.weights for s in scans]),
         voxel_m,
     )
-    total = cells.voxel_weights()
-    group_probabilities = cells.group_probabilities(total)
     return Submap(
         id=submap_id,
         scan_ids=np.asarray(scan_ids, dtype=np.int64),
         anchor_scan=int(scan_ids[mid]),
         pose=anchor_pose.copy(),
         timestamp=scans[mid].timestamp,
-        points=cells.voxel_centres(total),
-        probabilities=cells.voxel_probabilities(group_probabilities),
-        labels=index_to_raw(cells.voxel_classes(group_probabilities)),
+        points=cells.voxel_centres(),
+        probabilities=cells.voxel_probabilities(),
+        labels=index_to_raw(cells.voxel_classes()),
     )
 
 

@@ -84,23 +84,24 @@ def _cell_components(xyz: np.ndarray, eps: float) -> np.ndarray | None:
     radius = np.zeros(n_cells)
     np.maximum.at(radius, cell, norms3(xyz - centre[cell]))
 
-    def surely_linked(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Cell pairs whose bounding spheres are within eps of each other (every point pair is)."""
+    def spheres(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Squared centre distance and summed radius of cell pairs, and whether every point pair
+        of the two cells is within eps (their bounding spheres are)."""
         diff = centre[a] - centre[b]
+        gap2 = np.einsum("ij,ij->i", diff, diff)
         reach = radius[a] + radius[b]
-        return (reach <= eps) & (np.einsum("ij,ij->i", diff, diff) <= (eps - reach) ** 2)
+        return gap2, reach, (reach <= eps) & (gap2 <= (eps - reach) ** 2)
 
     # The 13 neighbours of a cell one way round: the 3 face neighbours are linked for sure, the 10
     # edge and corner neighbours when their points are close enough. This joins most fragments of a
     # surface before the pair search, which then runs on fewer cells (below).
     links = []
     for dx, dy, dz in NEIGHBOUR_STEPS:
-        target = cell_keys + ((dx << 2 * KEY_BITS) + (dy << KEY_BITS) + dz)
-        pos = np.minimum(np.searchsorted(cell_keys, target), n_cells - 1)
-        src = np.flatnonzero(cell_keys[pos] == target)
+        pos, found = _neighbours(cell_keys, dx, dy, dz)
+        src = np.flatnonzero(found)
         dst = pos[src]
         if abs(dx) + abs(dy) + abs(dz) > 1:
-            linked = surely_linked(src, dst)
+            linked = spheres(src, dst)[2]
             src, dst = src[linked], dst[linked]
         links.append(np.stack([src, dst], axis=1))
     comp = _graph_components(n_cells, np.concatenate(links))
@@ -111,11 +112,8 @@ def _cell_components(xyz: np.ndarray, eps: float) -> np.ndarray | None:
     pairs = near[tree.query_pairs(reach, output_type="ndarray")]
     pairs = pairs[comp[pairs[:, 0]] != comp[pairs[:, 1]]]
     a, b = pairs[:, 0], pairs[:, 1]
-    sure = surely_linked(a, b)
+    gap2, reach, sure = spheres(a, b)
     comp = _merge(comp, pairs[sure])
-    diff = centre[a] - centre[b]
-    gap2 = np.einsum("ij,ij->i", diff, diff)
-    reach = radius[a] + radius[b]
     maybe = ~sure & (gap2 <= (eps + reach) ** 2) & (comp[a] != comp[b])
     comp = _merge(comp, _exact_cell_links(xyz, cell, count, pairs[maybe], eps))
     # Isolated points: alone in their cell and in their component.
@@ -147,15 +145,21 @@ def _cells_near_other_components(cell_keys: np.ndarray, comp: np.ndarray, reach_
     np.maximum.at(high, block, comp)
     pure = low == high  # one component in the block
     alone = pure.copy()  # ... and in its neighbourhood
-    offsets = (-1, 0, 1)
-    for dx in offsets:
-        for dy in offsets:
-            for dz in offsets:
-                target = block_keys + ((dx << 2 * KEY_BITS) + (dy << KEY_BITS) + dz)
-                pos = np.minimum(np.searchsorted(block_keys, target), n_blocks - 1)
-                found = block_keys[pos] == target
-                alone &= ~found | (pure[pos] & (low[pos] == low))
+    for step in NEIGHBOUR_STEPS:
+        for dx, dy, dz in (step, (-step[0], -step[1], -step[2])):
+            pos, found = _neighbours(block_keys, dx, dy, dz)
+            alone &= ~found | (pure[pos] & (low[pos] == low))
     return np.flatnonzero(~alone[block])
+
+
+def _neighbours(sorted_keys: np.ndarray, dx: int, dy: int, dz: int) -> tuple[np.ndarray, np.ndarray]:
+    """For each packed key, the position of the key one (dx, dy, dz) step away and whether it exists.
+
+    Keys stay below ``(1 << KEY_BITS) - 1`` per axis, so a step never carries into another axis's
+    bits to hit a real key."""
+    target = sorted_keys + ((dx << 2 * KEY_BITS) + (dy << KEY_BITS) + dz)
+    pos = np.minimum(np.searchsorted(sorted_keys, target), sorted_keys.shape[0] - 1)
+    return pos, sorted_keys[pos] == target
 
 
 def _merge(comp: np.ndarray, links: np.ndarray) -> np.ndarray:

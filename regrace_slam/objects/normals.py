@@ -28,12 +28,11 @@ def weighted_covariances(queries: np.ndarray, neighbours: np.ndarray, valid: np.
     ``valid`` (Q, k) masks missing neighbours (objects with fewer than k points)."""
     offsets = neighbours - queries[:, None, :]
     dist = norms3(offsets)
-    complete = bool(valid.all())  # the usual case: the masking below would change nothing
-    if not complete:
+    if valid.all():  # the usual case: masking would change nothing
+        weights = dist.max(axis=1, keepdims=True) - dist
+    else:
         dist = np.where(valid, dist, 0.0)
-    weights = dist.max(axis=1, keepdims=True) - dist
-    if not complete:
-        weights = np.where(valid, weights, 0.0)
+        weights = np.where(valid, dist.max(axis=1, keepdims=True) - dist, 0.0)
     total = weights.sum(axis=1, keepdims=True)
     positive = total > 0
     if positive.all():
