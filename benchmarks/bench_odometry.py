@@ -27,6 +27,7 @@ from bench_pipeline import cpu_ticks  # noqa: E402
 
 from apps.run import preset_config  # noqa: E402
 from regrace_slam.geometry import snap_pose  # noqa: E402
+from regrace_slam.config import resolve_deskew  # noqa: E402
 from regrace_slam.io.folder import open_sequence  # noqa: E402
 from regrace_slam.odometry import KissOdometry  # noqa: E402
 
@@ -48,6 +49,7 @@ def count_iterations(odom: KissOdometry, source: np.ndarray, one_step, criterion
 def all_cores(sequence: str, scans: int) -> None:
     cfg = preset_config("cpu")
     seq = open_sequence(sequence, **cfg.input.reader_options())
+    cfg = resolve_deskew(cfg, seq.motion_compensated)
     n = min(scans, len(seq))
     odom = KissOdometry(cfg.odometry)
     ticks0, stolen0 = cpu_ticks()
@@ -78,18 +80,19 @@ def main() -> None:
 
     cfg = preset_config("cpu")
     cfg.odometry.max_num_threads = 1
-    seq = open_sequence(args.sequence, elevation_correction_deg=cfg.input.elevation_correction_deg)
+    seq = open_sequence(args.sequence, **cfg.input.reader_options())
+    cfg = resolve_deskew(cfg, seq.motion_compensated)
     n = min(args.scans, len(seq))
     odom = KissOdometry(cfg.odometry)
     one_step = Registration(1, cfg.odometry.convergence_criterion, 1)
-    seconds = dict.fromkeys(("read", "preprocess+voxelize", "registration", "update"), 0.0)
+    seconds = dict.fromkeys(("read", "prepare+deskew", "registration", "update"), 0.0)
     iterations, sources = [], []
     ticks0, stolen0 = cpu_ticks()
     for i in range(n):
         t0 = time.perf_counter()
         frame = seq.frame(i)
         t1 = time.perf_counter()
-        source, downsampled = odom._preprocess(frame, None)
+        source, downsampled = odom._deskewed(odom.prepare(frame))
         t2 = time.perf_counter()
         pose = odom._align(source)
         t3 = time.perf_counter()

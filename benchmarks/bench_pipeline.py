@@ -20,6 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from apps.run import preset_config  # noqa: E402
+from regrace_slam.config import resolve_deskew  # noqa: E402
 from regrace_slam.io.folder import open_sequence  # noqa: E402
 from regrace_slam.model.describe import Describer  # noqa: E402
 from regrace_slam.model.weights import load_model  # noqa: E402
@@ -42,7 +43,8 @@ def cpu_ticks() -> tuple[int, int]:
 
 def stage_times(seq_dir: str, n: int) -> None:
     cfg = preset_config("cpu")
-    seq = open_sequence(seq_dir)
+    seq = open_sequence(seq_dir, **cfg.input.reader_options())
+    cfg = resolve_deskew(cfg, seq.motion_compensated)
     labelled = bool(seq.has_labels)
     total: dict[str, float] = {}
 
@@ -94,7 +96,8 @@ def kiss_icp_alone(seq_dir: str, n: int) -> float:
     as KISS-SLAM runs it (and as the pipeline does, which only adds the snapping of its poses)."""
     cfg = preset_config("cpu")
     cfg.odometry.max_num_threads = 0
-    seq = open_sequence(seq_dir)
+    seq = open_sequence(seq_dir, **cfg.input.reader_options())
+    cfg = resolve_deskew(cfg, seq.motion_compensated)
     odom = KissOdometry(cfg.odometry)
     t0 = time.perf_counter()
     for i in range(n):

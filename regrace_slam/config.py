@@ -45,7 +45,11 @@ class OdometryConfig(Section):
 
     max_range: float = Field(100.0, gt=0)
     min_range: float = Field(0.0, ge=0)
-    deskew: bool = False
+    deskew: bool | None = Field(
+        None,
+        description="undo each scan's motion distortion with KISS-ICP's constant-velocity prediction "
+        "before registering it; unset: decided per sequence, like submaps.deskew",
+    )
     voxel_size: float | None = Field(None, gt=0)
     max_points_per_voxel: int = Field(20, ge=1)
     initial_threshold: float = Field(2.0, gt=0)
@@ -307,13 +311,17 @@ def load_config(path: str | Path | None, base: Config | None = None) -> Config:
     return config_from_dict(data, path)
 
 
+def decide_deskew(setting: bool | None, motion_compensated: bool | None) -> bool:
+    """A deskew setting decided for a sequence: as set, or, when unset, on unless the sequence's
+    scans are known to be motion-compensated (deskewing those again would smear them)."""
+    return (not motion_compensated) if setting is None else setting
+
+
 def resolve_deskew(cfg: Config, motion_compensated: bool | None) -> Config:
-    """``cfg`` with ``submaps.deskew`` decided for a sequence: as set, or, when unset, on unless the
-    sequence's scans are known to be motion-compensated (deskewing those again would smear them)."""
-    if cfg.submaps.deskew is not None:
-        return cfg
-    submaps = cfg.submaps.model_copy(update={"deskew": not motion_compensated})
-    return cfg.model_copy(update={"submaps": submaps})
+    """``cfg`` with ``odometry.deskew`` and ``submaps.deskew`` decided for a sequence."""
+    odometry = cfg.odometry.model_copy(update={"deskew": decide_deskew(cfg.odometry.deskew, motion_compensated)})
+    submaps = cfg.submaps.model_copy(update={"deskew": decide_deskew(cfg.submaps.deskew, motion_compensated)})
+    return cfg.model_copy(update={"odometry": odometry, "submaps": submaps})
 
 
 def dump_config(cfg: Config) -> str:

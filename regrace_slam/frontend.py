@@ -4,9 +4,9 @@ KISS-ICP's Python bindings hold the GIL while they register a scan, so a thread 
 stalls every other Python thread (measured here: a second thread got a quarter of a core while ICP
 ran). Separate processes give the loop stages the other core for real. Registration is the run's
 critical path, so whatever of the odometry does not depend on its state runs ahead of it in a reader
-process: reading each scan (with its elevation correction) and, without deskewing, KISS-ICP's range
-filter and voxel grids. The front-end registers and sends each scan once with its pose and the windows
-it closed, over a bounded queue; the back-end process pre-aggregates the scans into voxels (which
+process: reading each scan (with its elevation correction), KISS-ICP's range filter and voxel grids.
+The front-end deskews and registers each scan and sends it once with its pose and the windows it
+closed, over a bounded queue; the back-end process pre-aggregates the scans into voxels (which
 balances the cores' work), assembles the windows and consumes them in order, so results do not depend
 on timing.
 """
@@ -62,8 +62,8 @@ def _send_error(out_q, err: BaseException) -> None:
 
 
 def _reader_main(cfg: Config, sequence, n: int, out_q) -> None:
-    """Body of the reader process: each scan read and, when it can be, prepared for KISS-ICP
-    (``KissOdometry.prepare``), then sent with its seconds of work."""
+    """Body of the reader process: each scan read and prepared for KISS-ICP (``KissOdometry.prepare``),
+    then sent with its seconds of work."""
     from threadpoolctl import threadpool_limits
 
     from regrace_slam.odometry import KissOdometry
@@ -76,7 +76,7 @@ def _reader_main(cfg: Config, sequence, n: int, out_q) -> None:
             for i in range(n):
                 t0 = time.perf_counter()
                 frame = sequence.frame(i)
-                work = prep.prepare(frame) if prep.prepares_alone else frame
+                work = prep.prepare(frame)
                 fusion = _for_fusion(frame)
                 out_q.put(("scan", (i, fusion, work, time.perf_counter() - t0)))
     except KeyboardInterrupt:
@@ -105,15 +105,11 @@ def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, s
                     return
                 _, fusion, work, read_seconds = payload
                 t0 = time.perf_counter()
-                prepared = isinstance(work, tuple)
                 if i < cached_poses.shape[0]:
                     pose = cached_poses[i]
-                    if prepared:
-                        odom.replay_prepared(work, pose)
-                    else:
-                        odom.replay(work, pose)
+                    odom.replay_prepared(work, pose)
                 else:
-                    pose = odom.register_prepared(work) if prepared else odom.register(work)
+                    pose = odom.register_prepared(work)
                     if odo_cache is not None and (i + 1) % 100 == 0:
                         odo_cache.save(odom.poses)
                 closed, keep_from = tracker.step(i, pose[:3, 3])

@@ -163,7 +163,7 @@ class SlamPipeline:
         start_wall = time.perf_counter()
         timer = _Timer()
 
-        odo_fp = odometry_fingerprint(self.cfg.odometry, sequence, n)
+        odo_fp = odometry_fingerprint(cfg.odometry, sequence, n)
         odo_cache = submap_cache = None
         if self.out_dir is not None:
             cache_dir = self.out_dir / "cache"

@@ -100,14 +100,41 @@ def test_snapped_pose_stays_within_its_grid():
 
 def test_preparing_in_another_process_changes_nothing(tmp_path, kitti_dir):
     """The pipeline's reader process runs ``prepare`` on one thread ahead of the registration: the
-    poses must be exactly those of ``register``, and deskewing (state-dependent) must refuse it."""
+    poses must be exactly those of ``register``, deskewing (which uses the motion so far) included."""
     seq = KittiSequence(make_kitti_sequence(tmp_path, [0, 1, 2, 3], kitti_dir))
-    cfg = OdometryConfig()
-    whole = KissOdometry(cfg)
-    reader = KissOdometry(cfg.model_copy(update={"max_num_threads": 1}))
-    split = KissOdometry(cfg)
-    for i in range(len(seq)):
-        frame = seq.frame(i)
-        np.testing.assert_array_equal(split.register_prepared(reader.prepare(frame)), whole.register(frame))
-    with pytest.raises(ValueError, match="deskew"):
-        KissOdometry(OdometryConfig(deskew=True)).prepare(seq.frame(0))
+    for deskew in (False, True):
+        cfg = OdometryConfig(deskew=deskew)
+        whole = KissOdometry(cfg)
+        reader = KissOdometry(cfg.model_copy(update={"max_num_threads": 1}))
+        split = KissOdometry(cfg)
+        for i in range(len(seq)):
+            frame = seq.frame(i)
+            np.testing.assert_array_equal(split.register_prepared(reader.prepare(frame)), whole.register(frame))
+
+
+def test_deskewing_removes_the_drift_of_raw_sweeps():
+    """The simulator's sweeps are raw, like a spinning LiDAR's (each column fired at its own time while
+    the car moves): registered as they are, they bend the trajectory. Deskewed with the constant-velocity
+    prediction, the drift over 40 scans (25 m) must be several times smaller."""
+    from regrace_slam.config import SimulationConfig
+    from regrace_slam.io.kitti import Frame
+    from regrace_slam.simulation.generate import build_scenario, lidar_model
+    from regrace_slam.simulation.sensor import LidarSimulator
+
+    sim_cfg = SimulationConfig(seed=0, vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0)
+    world, traj, _, _ = build_scenario(sim_cfg, route="tiny")
+    sim = LidarSimulator(world, lidar_model(sim_cfg), seed=0)
+    first, last = 20, 60
+    truth = np.linalg.inv(traj.scan_poses()[first]) @ traj.scan_poses()[first : last + 1]
+    frames = [
+        Frame(k - first, k, sim.scan(traj, k)[0][:, :3].astype(np.float64), np.zeros(0, np.float32))
+        for k in range(first, last + 1)
+    ]
+    end_error = {}
+    for deskew in (False, True):
+        odom = KissOdometry(OdometryConfig(deskew=deskew))
+        end = [odom.register(frame) for frame in frames][-1]
+        end_error[deskew] = np.linalg.norm(end[:3, 3] - truth[-1][:3, 3])
+    assert np.linalg.norm(truth[-1][:3, 3]) > 20.0  # the car moved
+    assert end_error[True] < 0.25
+    assert end_error[True] < 0.4 * end_error[False]

@@ -149,7 +149,7 @@ def test_plain_folder_of_scans(kitti_dir):
 
 def test_which_scans_are_motion_compensated(tmp_path, kitti_dir):
     """KITTI odometry scans come deskewed; the simulator's (same layout) and a plain folder's do not
-    say, and an unset ``submaps.deskew`` follows that."""
+    say, and an unset ``submaps.deskew`` or ``odometry.deskew`` follows that."""
     import json
 
     from regrace_slam.config import Config, resolve_deskew
@@ -157,14 +157,18 @@ def test_which_scans_are_motion_compensated(tmp_path, kitti_dir):
     kitti = KittiSequence(make_kitti_sequence(tmp_path, [0, 1], kitti_dir))
     assert kitti.motion_compensated is True
     assert resolve_deskew(Config(), kitti.motion_compensated).submaps.deskew is False
+    assert resolve_deskew(Config(), kitti.motion_compensated).odometry.deskew is False
     (kitti.root / "world.json").write_text(json.dumps({"sensor": {"deskewed": False}}))
     assert KittiSequence(kitti.root).motion_compensated is False
     plain = open_sequence(kitti_dir / "real" / "00" / "velodyne")
     assert plain.motion_compensated is None
     assert resolve_deskew(Config(), plain.motion_compensated).submaps.deskew is True
+    assert resolve_deskew(Config(), plain.motion_compensated).odometry.deskew is True
     forced = Config()
     forced.submaps.deskew = True
-    assert resolve_deskew(forced, True).submaps.deskew is True  # a setting is never overridden
+    forced.odometry.deskew = True
+    resolved = resolve_deskew(forced, True)
+    assert resolved.submaps.deskew is True and resolved.odometry.deskew is True  # settings are kept
     (kitti.root / "world.json").write_text("{not json")
     with pytest.raises(InputError, match="world.json"):
         KittiSequence(kitti.root)
