@@ -319,9 +319,12 @@ def decide_deskew(setting: bool | None, motion_compensated: bool | None) -> bool
 
 def resolve_deskew(cfg: Config, motion_compensated: bool | None) -> Config:
     """``cfg`` with ``odometry.deskew`` and ``submaps.deskew`` decided for a sequence."""
-    odometry = cfg.odometry.model_copy(update={"deskew": decide_deskew(cfg.odometry.deskew, motion_compensated)})
-    submaps = cfg.submaps.model_copy(update={"deskew": decide_deskew(cfg.submaps.deskew, motion_compensated)})
-    return cfg.model_copy(update={"odometry": odometry, "submaps": submaps})
+    sections = {name: getattr(cfg, name) for name in ("odometry", "submaps")}
+    decided = {
+        name: section.model_copy(update={"deskew": decide_deskew(section.deskew, motion_compensated)})
+        for name, section in sections.items()
+    }
+    return cfg.model_copy(update=decided)
 
 
 def dump_config(cfg: Config) -> str:

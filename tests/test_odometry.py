@@ -109,7 +109,8 @@ def test_preparing_in_another_process_changes_nothing(tmp_path, kitti_dir):
         split = KissOdometry(cfg)
         for i in range(len(seq)):
             frame = seq.frame(i)
-            np.testing.assert_array_equal(split.register_prepared(reader.prepare(frame)), whole.register(frame))
+            split_pose = split.register_prepared(reader.prepare(frame))
+            np.testing.assert_array_equal(split_pose, whole.register(frame))
 
 
 def test_deskewing_removes_the_drift_of_raw_sweeps():
