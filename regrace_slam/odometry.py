@@ -42,7 +42,7 @@ class KissOdometry:
     KISS-ICP's constant-velocity prediction (the motion over the previous sweep), the pose then being
     the sensor's at mid-sweep. A raw sweep otherwise lies bent by the car's travel during it (about a
     metre at 10 m/s): ICP then needs more iterations and leaves a bias that adds up as drift (on the
-    simulated KITTI-00 route, odometry ATE 4.22 m raw, 0.55 m deskewed). Only the downsampled points
+    simulated KITTI-00 route, odometry ATE 4.22 m raw, 0.60 m deskewed). Only the downsampled points
     are deskewed (some 30k of a scan's 120k), after the voxel grids: the grids do not depend on the
     motion, so another process can still build them ahead (``prepare``)."""
 
@@ -87,8 +87,8 @@ class KissOdometry:
         self._advance(self._deskewed(prepared)[1], np.asarray(pose, dtype=np.float64))
 
     def _deskewed(self, prepared: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        motion = self._icp.last_delta
-        if not self.deskew or not self.poses or np.array_equal(motion, np.eye(4)):
+        motion = self._icp.last_delta  # the identity until two scans are registered: nothing to undo
+        if not self.deskew or np.array_equal(motion, np.eye(4)):
             return prepared
         return tuple(deskew_points(points, motion).astype(np.float64) for points in prepared)
 
