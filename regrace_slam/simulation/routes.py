@@ -123,7 +123,7 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
                 )
                 edges[((i, j), (i + di, j + dj))] = (xy, road)
 
-    pieces = []
+    pieces, lanes = [], []
     for a, b in zip(preset.route[:-1], preset.route[1:], strict=True):
         if (a, b) in edges:
             xy, road = edges[(a, b)]
@@ -135,8 +135,10 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
         t = np.gradient(xy, axis=0)
         t /= np.linalg.norm(t, axis=1, keepdims=True)
         right = np.stack([t[:, 1], -t[:, 0]], 1)
-        lane = min(road.half_width / 2.0, 2.0)
-        pieces.append((xy + lane * right)[:-1])
+        lanes.append(min(road.half_width / 2.0, 2.0))
+        pieces.append(xy + lanes[-1] * right)
+    _cut_right_turns(pieces, lanes)
+    pieces = [p[:-1] for p in pieces]
     if preset.tail_m is not None:
         last, s = resample_polyline(pieces[-1], 1.0)
         pieces[-1] = last[s <= preset.tail_m]
@@ -144,6 +146,28 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
     roads = [r for _, r in edges.values()]
     bbox = _bbox(np.concatenate([r.points[:, :2] for r in roads]), 30.0)
     return RoutePlan(roads=roads, bbox=bbox, trajectory=None, centreline=lane_path)
+
+
+def _arc_from_start(xy: np.ndarray) -> np.ndarray:
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+
+
+def _cut_right_turns(pieces: list[np.ndarray], lanes: list[float]) -> None:
+    """Shorten the lane pieces either side of each right turn, in place.
+
+    Keeping to the right lane, the car turns right inside the intersection: the incoming lane ends
+    past the start of the outgoing one, and joined as they are the path would step back there (a
+    90-degree turn on a metre's radius once smoothed, at some 150 deg/s, which no car can drive).
+    Cut back by both lanes' offsets, the pieces leave a gap that the smoothing rounds into a corner."""
+    for k in range(len(pieces) - 1):
+        a, b = pieces[k], pieces[k + 1]
+        da, db = a[-1] - a[-2], b[1] - b[0]
+        if da[0] * db[1] - da[1] * db[0] >= -0.3 * np.linalg.norm(da) * np.linalg.norm(db):
+            continue  # straight on or left: the lanes meet without overlapping
+        cut = lanes[k] + lanes[k + 1]
+        sa, sb = _arc_from_start(a), _arc_from_start(b)
+        pieces[k] = a[sa <= sa[-1] - cut]
+        pieces[k + 1] = b[sb >= cut]
 
 
 def time_lane_path(lane_path: np.ndarray, layout: GroundLayout, cruise: float, rng: np.random.Generator,

@@ -62,6 +62,12 @@ def test_town_has_same_and_opposite_direction_revisits():
     stats = revisit_statistics(traj.scan_poses(), traj.scan_times)
     assert 1000.0 <= traj.length <= 2000.0
     assert stats["same_direction"] >= 1 and stats["opposite_direction"] >= 1
+    # Drivable by a car at every turn, right turns included (a car turns on 5 m, not on 1 m).
+    poses = traj.scan_poses()
+    step = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1)
+    turn = np.abs(np.diff(np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))))
+    assert np.degrees(turn).max() < 7.0  # per 0.1 s sweep
+    assert np.min(step / np.maximum(turn, 1e-9)) > 3.0  # turning radius, metres
 
 
 def test_same_seed_same_world_other_seed_other_world():
