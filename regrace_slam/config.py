@@ -203,9 +203,15 @@ class RegistrationConfig(Section):
 class BackendConfig(Section):
     prior_sigmas: list[float] = Field([1e-3] * 6, min_length=6, max_length=6)
     # (roll, pitch, yaw in rad, x, y, z in m): GTSAM's Pose3 order, rotation first. Per edge of one
-    # submap stride (10 m): 1 % in translation, 0.06 deg in rotation, a little above KISS-ICP's drift
-    # on the simulated and real sequences (0.5-0.7 %, 0.25-0.35 deg per 100 m).
-    odometry_sigmas: list[float] = Field([0.001, 0.001, 0.001, 0.1, 0.1, 0.1], min_length=6, max_length=6)
+    # submap stride (10 m): twice the spread of KISS-ICP's errors over a stride, as measured on the
+    # simulated KITTI-00 route (benchmarks/bench_loop_bound.py prints them for any run with ground
+    # truth): 0.0022, 0.0009, 0.0004 rad and 0.023, 0.016, 0.018 m. A spinning LiDAR pins yaw best and
+    # roll worst (its vertical field of view is narrow), and travel (x) worst of the translations; an
+    # isotropic model spreads a loop's correction into the wrong axes. Much looser sigmas let loops that
+    # are right to within 2 m / 5 deg but off by decimetres pass GNC.
+    odometry_sigmas: list[float] = Field(
+        [0.0044, 0.0018, 0.0008, 0.046, 0.032, 0.036], min_length=6, max_length=6
+    )
     # With scaling on, odometry_sigmas hold for odometry_reference_m of travel and grow with
     # sqrt(distance / odometry_reference_m) (random-walk drift), never below odometry_min_distance_m.
     odometry_scale_with_distance: bool = False

@@ -84,7 +84,10 @@ def test_noise_order_is_rotation_then_translation():
 
 def test_odometry_noise_scales_with_distance():
     def second_node_cov(step: float) -> np.ndarray:
-        graph = PoseGraph(_plain(odometry_scale_with_distance=True, odometry_reference_m=5.0))
+        # A near-exact prior: its rotation, carried over the step's lever arm, would add to z.
+        graph = PoseGraph(
+            _plain(odometry_scale_with_distance=True, odometry_reference_m=5.0, prior_sigmas=[1e-6] * 6)
+        )
         graph.add_submap(0, np.eye(4))
         graph.add_submap(1, _pose([0, 0, 0], [step, 0, 0]))
         graph.update()
@@ -93,7 +96,9 @@ def test_odometry_noise_scales_with_distance():
     near, far = second_node_cov(5.0), second_node_cov(20.0)
     # Variance grows linearly with distance: 4x the distance, 4x the odometry's share.
     assert far[5, 5] == pytest.approx(4.0 * near[5, 5], rel=0.01)
-    assert near[5, 5] == pytest.approx(0.1**2, rel=0.01)
+    # At the reference distance: the odometry's own sigma (z).
+    z_sigma = _plain().odometry_sigmas[5]
+    assert near[5, 5] == pytest.approx(z_sigma**2, rel=0.01)
 
 
 LAP_ODOMETRY_SIGMAS = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]  # the lap's odometry turns 0.01 rad too much per step
