@@ -116,10 +116,7 @@ def main() -> None:
             gtsam.BetweenFactorPose3(int(a), int(b), exact(a, b), noise) for a, b in zip(q, c, strict=True)
         ]))
     print(f"{run}: {len(odometry)} scans, {n} submaps; odometry ATE {odo:.4f} m")
-    stride = np.stack([
-        gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(truth[a]) @ truth[b]).between(gtsam.Pose3(f.measured())))
-        for f in chain for a, b in [f.keys()]
-    ])
+    stride = np.stack([gtsam.Pose3.Logmap(exact(*f.keys()).between(f.measured())) for f in chain])
     spread = " ".join(f"{x:.4f}" for x in stride.std(axis=0))
     print(f"odometry error per stride, std (roll pitch yaw rad, x y z m; backend.odometry_sigmas): {spread}")
     print(f"{'loops':<48} {'SLAM ATE [m]':>12} {'ratio':>7} {'anchors only [m]':>17}")

@@ -33,10 +33,14 @@ class Road:
 PARKING_LANE_M = 2.2
 
 
+def arc_lengths(points: np.ndarray) -> np.ndarray:
+    """(K,) distance along a polyline (K, D) from its first point, measured in the ground plane."""
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1))]
+
+
 def resample_polyline(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     """Points every ``step`` metres along a polyline (K, D) and their arc length."""
-    seg = np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1)
-    s = np.r_[0.0, np.cumsum(seg)]
+    s = arc_lengths(points)
     n = max(int(np.ceil(s[-1] / step)), 1)
     q = np.linspace(0.0, s[-1], n + 1)
     out = np.stack([np.interp(q, s, points[:, d]) for d in range(points.shape[1])], axis=1)

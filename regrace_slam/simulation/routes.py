@@ -10,7 +10,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from regrace_slam.simulation.layout import GroundLayout, Road, resample_polyline
+from regrace_slam.simulation.layout import GroundLayout, Road, arc_lengths, resample_polyline
 from regrace_slam.simulation.trajectory import Trajectory, with_end_extrapolation
 
 MOUNT_HEIGHT_M = 1.73  # HDL-64E above the road on the KITTI car
@@ -148,10 +148,6 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
     return RoutePlan(roads=roads, bbox=bbox, trajectory=None, centreline=lane_path)
 
 
-def _arc_from_start(xy: np.ndarray) -> np.ndarray:
-    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
-
-
 def _cut_right_turns(pieces: list[np.ndarray], lanes: list[float]) -> None:
     """Shorten the lane pieces either side of each right turn, in place.
 
@@ -165,7 +161,7 @@ def _cut_right_turns(pieces: list[np.ndarray], lanes: list[float]) -> None:
         if da[0] * db[1] - da[1] * db[0] >= -0.3 * np.linalg.norm(da) * np.linalg.norm(db):
             continue  # straight on or left: the lanes meet without overlapping
         cut = lanes[k] + lanes[k + 1]
-        sa, sb = _arc_from_start(a), _arc_from_start(b)
+        sa, sb = arc_lengths(a), arc_lengths(b)
         pieces[k] = a[sa <= sa[-1] - cut]
         pieces[k + 1] = b[sb >= cut]
 
