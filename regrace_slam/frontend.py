@@ -5,10 +5,18 @@ stalls every other Python thread (measured here: a second thread got a quarter o
 ran). Separate processes give the loop stages the other core for real. Registration is the run's
 critical path, so whatever of the odometry does not depend on its state runs ahead of it in a reader
 process: reading each scan (with its elevation correction), KISS-ICP's range filter and voxel grids.
-The front-end deskews and registers each scan and sends it once with its pose and the windows it
-closed, over a bounded queue; the back-end process pre-aggregates the scans into voxels (which
-balances the cores' work), assembles the windows and consumes them in order, so results do not depend
-on timing.
+The front-end deskews and registers each scan and sends its pose and the windows it closed over a
+bounded queue; the reader sends what fusion needs of each scan straight to the loop stages (a
+megabyte and more that the front-end then neither receives nor sends on). They pre-aggregate the
+scans into voxels, assemble the windows and consume them in order, so results do not depend on
+timing.
+
+Registration sets the pace, so everything else runs at a lower CPU priority (``BACKGROUND_NICE``): the
+reader and the thread that runs the loop stages. KISS-ICP splits each ICP iteration over both cores
+and waits for the slower half; at equal priority the other processes keep preempting one of its
+threads, and it then spends its time waiting instead of registering (on the simulated KITTI-00
+route, 10 % more CPU for the same poses). Deprioritized, they take the cores while ICP is between
+iterations or waiting for a scan, and the queues absorb the difference.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ import dataclasses
 import multiprocessing as mp
 import queue
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Iterator
@@ -26,10 +35,12 @@ import numpy as np
 
 from regrace_slam.config import Config
 from regrace_slam.io.kitti import Frame
+from regrace_slam.runtime import lower_thread_priority
 from regrace_slam.submaps import PendingSubmap, ScanStore, SweepMotion, WindowTracker, buffer_scan
 
-QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each): lets odometry run two windows ahead
+QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each for fusion): lets odometry run two windows ahead
 READ_AHEAD = 8  # scans the reader prepares ahead of the registration
+BACKGROUND_NICE = 10  # nice increment of the reader and of the loop stages (see the module docstring)
 
 
 @dataclass
@@ -61,14 +72,16 @@ def _send_error(out_q, err: BaseException) -> None:
         out_q.put(("error", RuntimeError("".join(traceback.format_exception(err)))))
 
 
-def _reader_main(cfg: Config, sequence, n: int, out_q) -> None:
+def _reader_main(cfg: Config, sequence, n: int, out_q, fusion_conn) -> None:
     """Body of the reader process: each scan read and prepared for KISS-ICP (``KissOdometry.prepare``),
-    then sent with its seconds of work."""
+    then sent to the front-end with its seconds of work; what fusion needs goes to the loop stages
+    (through ``fusion_conn``, first, so that it is there whenever the front-end's pose is)."""
     from threadpoolctl import threadpool_limits
 
     from regrace_slam.odometry import KissOdometry
 
     try:
+        lower_thread_priority(BACKGROUND_NICE)
         with threadpool_limits(limits=1):
             # One thread: the reader fills the gaps the registration leaves, it must not compete
             # with it. The preparation does not depend on the thread count.
@@ -77,8 +90,8 @@ def _reader_main(cfg: Config, sequence, n: int, out_q) -> None:
                 t0 = time.perf_counter()
                 frame = sequence.frame(i)
                 work = prep.prepare(frame)
-                fusion = _for_fusion(frame)
-                out_q.put(("scan", (i, fusion, work, time.perf_counter() - t0)))
+                fusion_conn.send((i, _for_fusion(frame)))
+                out_q.put(("scan", (i, work, time.perf_counter() - t0)))
     except KeyboardInterrupt:
         pass  # the parent sees the interrupt too and stops the run
     except BaseException as err:  # handed down the chain to the parent, which re-raises it
@@ -86,8 +99,8 @@ def _reader_main(cfg: Config, sequence, n: int, out_q) -> None:
 
 
 def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, scans_done) -> None:
-    """Body of the front-end process: scans come from the reader through ``in_q`` in order, every
-    message goes through ``out_q`` in order."""
+    """Body of the front-end process: prepared scans come from the reader through ``in_q`` in order,
+    every pose and closed window goes through ``out_q`` in order."""
     from threadpoolctl import threadpool_limits
 
     from regrace_slam.odometry import KissOdometry, OdometryCache
@@ -103,7 +116,7 @@ def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, s
                 if kind == "error":
                     out_q.put((kind, payload))
                     return
-                _, fusion, work, read_seconds = payload
+                _, work, read_seconds = payload
                 t0 = time.perf_counter()
                 if i < cached_poses.shape[0]:
                     pose = cached_poses[i]
@@ -114,11 +127,11 @@ def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, s
                         odo_cache.save(odom.poses)
                 closed, keep_from = tracker.step(i, pose[:3, 3])
                 seconds["odometry"] += read_seconds + time.perf_counter() - t0
-                out_q.put(("scan", (i, fusion, pose, closed, keep_from)))
+                out_q.put(("scan", (i, pose, closed, keep_from)))
                 scans_done.value = i + 1
             if odo_cache is not None:
                 odo_cache.save(odom.poses)
-            out_q.put(("scan", (-1, None, None, tracker.finish(), None)))
+            out_q.put(("scan", (-1, None, tracker.finish(), None)))
             out_q.put(("done", FrontendResult(np.asarray(odom.poses), seconds)))
     except KeyboardInterrupt:
         pass
@@ -137,18 +150,38 @@ class Frontend:
     """Runs the front-end process; iterate to get the closed windows, then read ``result``.
 
     ``cache_spec`` is (folder, fingerprint) of the odometry cache, or None; ``cached_poses`` are the
-    poses a resumed run replays instead of registering."""
+    poses a resumed run replays instead of registering. Once ``stop`` is set, iterating raises
+    KeyboardInterrupt."""
 
-    def __init__(self, cfg: Config, sequence, n: int, cached_poses: np.ndarray, cache_spec=None):
+    def __init__(
+        self,
+        cfg: Config,
+        sequence,
+        n: int,
+        cached_poses: np.ndarray,
+        cache_spec=None,
+        stop: threading.Event | None = None,
+    ):
         ctx = mp.get_context(_start_method())
         self._queue = ctx.Queue(maxsize=QUEUE_SCANS)
         scans = ctx.Queue(maxsize=READ_AHEAD)
+        # The scans for fusion come through a pipe that only the reader writes to (the parent closes
+        # its end once the reader has started): if the reader dies mid-scan, reading it ends with
+        # EOFError instead of waiting for the rest of the message. A thread drains it into a queue
+        # that needs no bound: the reader is never more than the two queues (and a scan in each
+        # process's hands) ahead of the loop stages.
+        self._fusion_in, self._fusion_out = ctx.Pipe(duplex=False)
+        self._fusion: queue.Queue = queue.Queue()
+        self._drain = threading.Thread(target=self._drain_fusion, name="regrace-fusion", daemon=True)
         self._store = ScanStore(cfg.submaps.voxel_m)
         self._motion = SweepMotion(cfg.submaps.deskew)
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
         self._reader = ctx.Process(
-            target=_reader_main, args=(cfg, sequence, n, scans), name="regrace-reader", daemon=True
+            target=_reader_main,
+            args=(cfg, sequence, n, scans, self._fusion_out),
+            name="regrace-reader",
+            daemon=True,
         )
         odometry = ctx.Process(
             target=_frontend_main,
@@ -157,6 +190,7 @@ class Frontend:
             daemon=True,
         )
         self._processes = (self._reader, odometry)
+        self._stop = stop or threading.Event()
         self.result: FrontendResult | None = None
 
     @property
@@ -164,36 +198,41 @@ class Frontend:
         return int(self._scans_done.value)
 
     def __enter__(self) -> Frontend:
-        for process in self._processes:
+        self._reader.start()
+        self._fusion_out.close()  # before the front-end forks: it must not hold the pipe open either
+        self._drain.start()
+        for process in self._processes[1:]:
             process.start()
         return self
+
+    def _drain_fusion(self) -> None:
+        while True:
+            try:
+                item = self._fusion_in.recv()
+            except (EOFError, OSError):
+                self._fusion.put(None)  # the reader is gone: nothing more will come
+                return
+            self._fusion.put(item)
 
     def __exit__(self, *exc) -> None:
         for process in self._processes:
             if process.is_alive():
                 process.terminate()
             process.join()
+        if self._drain.is_alive():
+            self._drain.join(timeout=5.0)  # ends at the EOF of the reader's exit
+        self._fusion_in.close()
 
     def submaps(self) -> Iterator[PendingSubmap]:
         """The closed windows in order; raises the front-end's error if it failed."""
         while True:
-            try:
-                kind, payload = self._queue.get(timeout=1.0)
-            except queue.Empty:
-                for process in self._processes:
-                    # The reader may exit once it has sent every scan; the front-end only after
-                    # "done", which would then be waiting in the queue.
-                    finished = process is self._reader and process.exitcode == 0
-                    if not process.is_alive() and not finished:
-                        raise FrontendError(
-                            f"the {process.name} process exited (code {process.exitcode}) before finishing"
-                        ) from None
-                continue
+            kind, payload = self._get(self._queue)
             if kind == "scan":
-                i, frame, pose, closed, keep_from = payload
+                i, pose, closed, keep_from = payload
                 t0 = time.perf_counter()
                 scan = None
-                if frame is not None:
+                if i >= 0:
+                    _, frame = self._next_fusion(i)
                     motion = self._motion.step(i, pose)
                     scan = buffer_scan(frame, pose, self._store.voxel_m, motion)
                 self._buffer_seconds += time.perf_counter() - t0
@@ -204,3 +243,35 @@ class Frontend:
                 return
             else:
                 raise payload
+
+    def _next_fusion(self, i: int):
+        item = self._get(self._fusion)
+        if item is None:
+            self._fusion.put(None)
+            self._reader.join(timeout=5.0)  # the pipe closes as the reader exits: let it finish
+            self._check_processes()  # a reader that died: raises with its exit code
+            raise FrontendError(f"the regrace-reader process ended before sending scan {i} for fusion")
+        if item[0] != i:
+            raise FrontendError(f"scan {item[0]} arrived for fusion where scan {i} was due")
+        return item
+
+    def _get(self, q):
+        """The next message of ``q``, checking meanwhile that the processes are alive and that the
+        run was not stopped."""
+        while True:
+            if self._stop.is_set():
+                raise KeyboardInterrupt
+            try:
+                return q.get(timeout=0.5)
+            except queue.Empty:
+                self._check_processes()
+
+    def _check_processes(self) -> None:
+        for process in self._processes:
+            # The reader may exit once it has sent every scan; the front-end only after "done",
+            # which would then be waiting in the queue.
+            finished = process is self._reader and process.exitcode == 0
+            if not process.is_alive() and not finished:
+                raise FrontendError(
+                    f"the {process.name} process exited (code {process.exitcode}) before finishing"
+                ) from None

@@ -2,14 +2,15 @@
 registration and the iSAM2 pose graph; optimized poses are written back to the submaps and every scan.
 
 Three processes share the work (both cores): a reader and the front-end (``frontend``) read scans,
-run KISS-ICP and decide the submap windows; this one buffers the scans, fuses closed windows and runs
-the loop stages and the back-end.
-Results do not depend on timing: submaps are consumed strictly in order.
+run KISS-ICP and decide the submap windows; a thread of this one buffers the scans, fuses closed
+windows and runs the loop stages and the back-end, at a lower priority than the registration (see
+``frontend``). Results do not depend on timing: submaps are consumed strictly in order.
 """
 
 from __future__ import annotations
 
 import shutil
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ import numpy as np
 
 from regrace_slam.backend import PoseGraph, interpolate_scan_poses
 from regrace_slam.config import Config, resolve_deskew
-from regrace_slam.frontend import Frontend
+from regrace_slam.frontend import BACKGROUND_NICE, Frontend
 from regrace_slam.geometry import rotation_angle_deg
 from regrace_slam.loops.detector import LoopDetector
 from regrace_slam.model.describe import Describer
@@ -28,7 +29,7 @@ from regrace_slam.model.weights import load_model
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.odometry import OdometryCache, odometry_fingerprint
 from regrace_slam.registration import register_objects
-from regrace_slam.runtime import limited_threads, reuse_freed_memory
+from regrace_slam.runtime import limited_threads, lower_thread_priority, reuse_freed_memory, run_in_thread
 from regrace_slam.submap_cache import SubmapCache, submap_fingerprint
 from regrace_slam.submaps import PendingSubmap
 
@@ -146,9 +147,10 @@ class SlamPipeline:
         """Run SLAM over the first ``max_scans`` scans (all by default) of a sequence or folder."""
         reuse_freed_memory()  # before the front-end process forks, which inherits it
         with limited_threads(1):
-            return self._run(sequence, max_scans)
+            # A thread of its own: its priority drops once the front-end has started.
+            return run_in_thread(lambda stop: self._run(sequence, max_scans, stop), "regrace-loops")
 
-    def _run(self, sequence, max_scans: int | None) -> SlamResult:
+    def _run(self, sequence, max_scans: int | None, stop: threading.Event) -> SlamResult:
         from regrace_slam.io.folder import open_sequence
 
         if isinstance(sequence, (str, Path)):
@@ -181,7 +183,8 @@ class SlamPipeline:
         graph, loops = state.graph, state.loops
         submaps: list[SubmapRecord] = []
         cache_spec = (odo_cache.path.parent, odo_cache.fingerprint) if odo_cache is not None else None
-        with Frontend(cfg, sequence, n, cached_poses, cache_spec) as frontend:
+        with Frontend(cfg, sequence, n, cached_poses, cache_spec, stop) as frontend:
+            lower_thread_priority(BACKGROUND_NICE)  # after the fork: the front-end keeps its priority
             for pending in frontend.submaps():
                 objects, descriptor = self._describe(pending, labelled, submap_cache, timer)
                 self._close_loops(pending, objects, descriptor, state)

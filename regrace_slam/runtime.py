@@ -9,8 +9,13 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import os
 import sys
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
+from typing import TypeVar
+
+T = TypeVar("T")
 
 _M_TRIM_THRESHOLD = -1  # glibc mallopt parameters (malloc.h)
 _M_MMAP_THRESHOLD = -3
@@ -47,3 +52,47 @@ def limited_threads(n: int = 1) -> Iterator[None]:
             yield
     finally:
         torch.set_num_threads(before)
+
+
+def lower_thread_priority(increment: int) -> bool:
+    """Raise the calling thread's nice value by ``increment``, for good: only a privileged process
+    may raise it back. On Linux the nice value is per thread, so only this thread (and the threads
+    and processes it starts afterwards) runs at the lower priority. Returns False where that is not
+    available (nothing changed)."""
+    if increment <= 0 or not sys.platform.startswith("linux"):
+        return False
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
+def run_in_thread(fn: Callable[[threading.Event], T], name: str) -> T:
+    """``fn(stop)`` in a thread of its own, its result returned or its exception raised here.
+
+    What the thread does to itself (``lower_thread_priority``) ends with it, so the caller's thread
+    keeps its priority. An interrupt (Ctrl-C) reaches the calling thread only: it sets ``stop``,
+    which ``fn`` must check often, and waits for ``fn`` to return before it propagates."""
+    stop = threading.Event()
+    outcome: dict = {}
+
+    def body() -> None:
+        try:
+            outcome["result"] = fn(stop)
+        except BaseException as err:  # handed to the caller, which re-raises it
+            outcome["error"] = err
+
+    worker = threading.Thread(target=body, name=name, daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive():
+            worker.join(timeout=0.5)
+    except KeyboardInterrupt:
+        stop.set()
+        worker.join()
+        raise
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["result"]
