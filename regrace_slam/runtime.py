@@ -75,7 +75,7 @@ def run_in_thread(fn: Callable[[threading.Event], T], name: str) -> T:
     What the thread does to itself (``lower_thread_priority``) ends with it, so the caller's thread
     keeps its priority. An interrupt (Ctrl-C) reaches the calling thread only: it sets ``stop``,
     which ``fn`` must check often, and waits for ``fn`` to return before it propagates."""
-    stop = threading.Event()
+    stop, done = threading.Event(), threading.Event()
     outcome: dict = {}
 
     def body() -> None:
@@ -83,15 +83,19 @@ def run_in_thread(fn: Callable[[threading.Event], T], name: str) -> T:
             outcome["result"] = fn(stop)
         except BaseException as err:  # handed to the caller, which re-raises it
             outcome["error"] = err
+        finally:
+            done.set()
 
-    worker = threading.Thread(target=body, name=name, daemon=True)
-    worker.start()
+    # Waits on ``done``, not Thread.join: a join that an interrupt breaks can mark the thread as
+    # finished while it still runs (seen on CPython 3.11).
+    threading.Thread(target=body, name=name, daemon=True).start()
     try:
-        while worker.is_alive():
-            worker.join(timeout=0.5)
+        while not done.wait(0.5):
+            pass
     except KeyboardInterrupt:
         stop.set()
-        worker.join()
+        while not done.wait(0.5):
+            pass
         raise
     if "error" in outcome:
         raise outcome["error"]
