@@ -47,7 +47,7 @@ def submap_anchors(odometry: np.ndarray, cfg) -> np.ndarray:
         windows += tracker.step(i, pose[:3, 3])[0]
     windows += tracker.finish()
     windows.sort(key=lambda w: w.id)
-    return np.array([w.start + (w.end - w.start + 1) // 2 for w in windows])
+    return np.array([w.anchor_scan for w in windows])
 
 
 def rmse(errors: np.ndarray) -> float:

@@ -15,8 +15,9 @@ Registration sets the pace, so everything else runs at a lower CPU priority (``B
 reader and the thread that runs the loop stages. KISS-ICP splits each ICP iteration over both cores
 and waits for the slower half; at equal priority the other processes keep preempting one of its
 threads, and it then spends its time waiting instead of registering (on the simulated KITTI-00
-route, 10 % more CPU for the same poses). Deprioritized, they take the cores while ICP is between
-iterations or waiting for a scan, and the queues absorb the difference.
+route, 6-10 % more CPU for the same poses, in paired runs of 300-600 scans). Deprioritized, they
+take the cores while ICP is between iterations or waiting for a scan, and the queues absorb the
+difference.
 """
 
 from __future__ import annotations
@@ -232,7 +233,7 @@ class Frontend:
                 t0 = time.perf_counter()
                 scan = None
                 if i >= 0:
-                    _, frame = self._next_fusion(i)
+                    frame = self._next_fusion(i)
                     motion = self._motion.step(i, pose)
                     scan = buffer_scan(frame, pose, self._store.voxel_m, motion)
                 self._buffer_seconds += time.perf_counter() - t0
@@ -244,16 +245,15 @@ class Frontend:
             else:
                 raise payload
 
-    def _next_fusion(self, i: int):
+    def _next_fusion(self, i: int) -> Frame:
         item = self._get(self._fusion)
         if item is None:
-            self._fusion.put(None)
             self._reader.join(timeout=5.0)  # the pipe closes as the reader exits: let it finish
             self._check_processes()  # a reader that died: raises with its exit code
             raise FrontendError(f"the regrace-reader process ended before sending scan {i} for fusion")
         if item[0] != i:
             raise FrontendError(f"scan {item[0]} arrived for fusion where scan {i} was due")
-        return item
+        return item[1]
 
     def _get(self, q):
         """The next message of ``q``, checking meanwhile that the processes are alive and that the

@@ -237,6 +237,11 @@ class Window:
     start: int
     end: int
 
+    @property
+    def anchor_scan(self) -> int:
+        """The middle scan, whose frame the submap is in (as ``PendingSubmap.anchor_scan``)."""
+        return self.start + (self.end - self.start + 1) // 2
+
 
 class WindowTracker:
     """Decides the windows from the scan positions alone.
