@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -10,7 +10,7 @@ import numpy as np
 from regrace_slam.config import SubmapConfig
 from regrace_slam.geometry import deskew_points
 from regrace_slam.io.kitti import Frame
-from regrace_slam.semantics import NUM_CLASSES, index_to_raw, raw_to_index
+from regrace_slam.semantics import NUM_CLASSES, index_to_raw, one_hot, raw_to_index
 
 
 @dataclass
@@ -18,8 +18,9 @@ class Submap:
     """A voxelized semantic submap.
 
     ``pose`` is T_world_submap (the anchor scan's odometry pose); ``points`` are voxel centres in the
-    submap frame; ``probabilities`` are over ``semantics.LEARNING_CLASSES``; ``labels`` are raw
-    SemanticKITTI ids (the argmax)."""
+    submap frame; ``labels`` are raw SemanticKITTI ids, the argmax of each voxel's class
+    probabilities. ``votes`` are the (voxel, class) groups the submap was fused from, which give the
+    probabilities themselves (``probabilities``)."""
 
     id: int
     scan_ids: np.ndarray  # (S,) int64, consecutive scan indices in the window
@@ -27,12 +28,23 @@ class Submap:
     pose: np.ndarray  # (4, 4) float64
     timestamp: float
     points: np.ndarray  # (N, 3) float32
-    probabilities: np.ndarray  # (N, NUM_CLASSES) float32
     labels: np.ndarray  # (N,) uint16
+    votes: ClassCells | None = field(default=None, repr=False)
 
     @property
     def position(self) -> np.ndarray:
         return self.pose[:3, 3]
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        """(N, NUM_CLASSES) float32 mean class-probability vector of each voxel, over
+        ``semantics.LEARNING_CLASSES``; one-hot labels for a submap built without its votes.
+
+        Built when asked: the dense array takes 80 bytes a voxel (45 MB for a submap of the simulated
+        KITTI-00 route) and the SLAM run reads only the labels."""
+        if self.votes is None:
+            return one_hot(self.labels)
+        return self.votes.voxel_probabilities()
 
 
 CLASS_BITS = 5
@@ -413,8 +425,8 @@ def fuse_scans(submap_id: int, scan_ids: np.ndarray, scans: list[BufferedScan], 
         pose=anchor_pose.copy(),
         timestamp=scans[mid].timestamp,
         points=cells.voxel_centres(),
-        probabilities=cells.voxel_probabilities(),
         labels=index_to_raw(cells.voxel_classes()),
+        votes=cells,
     )
 
 

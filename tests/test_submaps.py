@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from regrace_slam.config import SubmapConfig
 from regrace_slam.io.kitti import Frame, KittiSequence
 from regrace_slam.io.pointcloud import read_ply, write_ply
-from regrace_slam.semantics import LEARNING_CLASSES
+from regrace_slam.semantics import LEARNING_CLASSES, index_to_raw
 from regrace_slam.submaps import SubmapBuilder, submap_from_frames, voxelize
 from tests.conftest import make_kitti_sequence
 
@@ -39,6 +39,12 @@ def test_real_submap_is_voxelized_in_the_middle_scan_frame(tmp_path, kitti_dir, 
     moved = frames[0].points @ rel[:3, :3].T + rel[:3, 3]
     assert np.median(tree.query(moved[::10])[0]) < 0.06
     assert unmoved > 5 * np.mean(tree.query(moved[::10])[0])
+
+    # Class probabilities, built on demand from the votes: distributions whose argmax is the label.
+    probs = submap.probabilities
+    assert probs.shape == (points.shape[0], len(LEARNING_CLASSES))
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(index_to_raw(probs.argmax(axis=1)), submap.labels)
 
 
 def test_voxel_probabilities_are_averaged():

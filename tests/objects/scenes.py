@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from regrace_slam.semantics import one_hot
 from regrace_slam.submaps import Submap
 
 VOXEL_M = 0.1
@@ -99,7 +98,6 @@ def build_scene(parts: list[tuple[str, int, np.ndarray]], seed: int = 0, submap_
         pose=np.eye(4),
         timestamp=0.0,
         points=points.astype(np.float32),
-        probabilities=one_hot(raw),
         labels=raw,
     )
     return Scene(submap, instance, [p[0] for p in parts], [p[1] for p in parts])

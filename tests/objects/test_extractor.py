@@ -98,7 +98,6 @@ def test_empty_submap_has_no_objects(street):
     empty = dataclasses.replace(
         street.submap,
         points=np.zeros((0, 3), np.float32),
-        probabilities=np.zeros((0, 20), np.float32),
         labels=np.zeros(0, np.uint16),
     )
     objs = extract_objects(empty, ObjectConfig())

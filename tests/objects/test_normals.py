@@ -21,7 +21,7 @@ def normals_of(objects: list[np.ndarray], k: int = 32, viewpoint=None) -> list[n
 def test_weights_favour_near_neighbours_and_ignore_the_farthest():
     q = np.zeros((1, 3))
     nb = np.array([[[1.0, 0, 0], [0, 2.0, 0], [0, 0, 3.0]]])
-    cov = weighted_covariances(q, nb, np.ones((1, 3), bool))[0]
+    cov = weighted_covariances((nb - q[:, None, :]).transpose(2, 0, 1), np.ones((1, 3), bool))[0]
     # weights (3-1, 3-2, 3-3) / 3 on the squared offsets along each axis
     np.testing.assert_allclose(np.diag(cov), [2 / 3 * 1.0, 1 / 3 * 4.0, 0.0])
     assert np.allclose(cov, np.diag(np.diag(cov)))
@@ -89,3 +89,23 @@ def test_walls_are_flat_but_poles_and_cars_are_not():
     centres = np.stack([p.mean(axis=0) for p in parts])
     flat = flat_objects(pts - centres[owner], owner, len(parts), 0.1)
     np.testing.assert_array_equal(flat, [True, True, False, False, False])
+
+
+def test_smallest_eigenvectors_match_eigh_and_survive_degenerate_matrices():
+    from regrace_slam.objects.normals import smallest_eigenvectors
+
+    rng = np.random.default_rng(4)
+    # Surface-like covariances: two large eigenvalues, one small, in random orientations.
+    rot = Rotation.random(2000, random_state=5).as_matrix()
+    eig = np.stack([rng.uniform(1e-6, 1e-3, 2000), rng.uniform(0.01, 1, 2000), rng.uniform(1, 4, 2000)], 1)
+    cov = rot @ (eig[:, :, None] * rot.transpose(0, 2, 1))
+    ref = np.linalg.eigh(cov)[1][:, :, 0]
+    got = smallest_eigenvectors(cov)
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    assert np.abs(np.einsum("qi,qi->q", got, ref)).min() > 1 - 1e-12
+    # A line (repeated smallest eigenvalue), a point, a sphere: still unit eigenvectors.
+    line = np.outer([1.0, 2.0, 2.0], [1.0, 2.0, 2.0])[None]
+    special = np.concatenate([line, np.zeros((1, 3, 3)), np.eye(3)[None]])
+    vec = smallest_eigenvectors(special)
+    np.testing.assert_allclose(np.linalg.norm(vec, axis=1), 1.0, atol=1e-12)
+    assert abs(vec[0] @ [1.0, 2.0, 2.0]) < 1e-9, "a line's normal is perpendicular to it"
