@@ -131,15 +131,19 @@ def compare_clustering(points: np.ndarray, groups: np.ndarray | None, eps: float
 
 def compare_fps(repeats: int) -> None:
     import fpsample
+    import open3d as o3d
 
     rng = np.random.default_rng(0)
     for n in (2500, 8192):
         pts = rng.random((n, 3)) * [4.2, 1.8, 1.5]
         _, w1, c1 = timed(lambda p=pts: farthest_point_indices(p, 1024), repeats)
-        row(f"FPS 1024 of {n}, open3d (used)", w1, c1)
+        row(f"FPS 1024 of {n}, pruned (used)", w1, c1)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        _, w2, c2 = timed(lambda c=cloud: c.farthest_point_down_sample(1024, 0), repeats)
+        row(f"FPS 1024 of {n}, open3d", w2, c2, f"x{w2 / w1:.1f} wall")
         p32 = pts.astype(np.float32)
-        _, w2, c2 = timed(lambda p=p32: fpsample.fps_sampling(p, 1024, start_idx=0), repeats)
-        row(f"FPS 1024 of {n}, fpsample vanilla", w2, c2, f"x{w2 / w1:.1f} wall")
+        _, w3, c3 = timed(lambda p=p32: fpsample.fps_sampling(p, 1024, start_idx=0), repeats)
+        row(f"FPS 1024 of {n}, fpsample vanilla", w3, c3, f"x{w3 / w1:.1f} wall")
 
 
 def main() -> None:

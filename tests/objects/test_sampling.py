@@ -36,6 +36,18 @@ def test_is_the_exact_fps_set_from_the_first_point(car_like):
     np.testing.assert_array_equal(np.sort(idx), np.sort(reference_fps(car_like, 1024)))
 
 
+def test_ties_go_to_the_lower_index_sample_for_sample():
+    """On a grid nearly every step is a tie: the pruned FPS must still pick what the textbook loop
+    picks (numpy's argmax: the first of the farthest), in the same order."""
+    from regrace_slam.objects.sampling import _morton_order, _pruned_fps
+
+    grid = np.stack(np.meshgrid(np.arange(12), np.arange(10), np.arange(8), indexing="ij"), -1)
+    points = grid.reshape(-1, 3)[np.random.default_rng(0).permutation(960)].astype(np.float64)
+    order = _morton_order(points)
+    chosen = _pruned_fps(np.ascontiguousarray(points[order]), order, 300)
+    np.testing.assert_array_equal(chosen, reference_fps(points, 300))
+
+
 def test_gives_exactly_p_points_that_cover_the_object(car_like):
     idx = sample_indices(car_like, 1024)
     assert idx.shape == (1024,) and np.unique(idx).size == 1024
