@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 
 from regrace_slam.config import SubmapConfig
 from regrace_slam.geometry import deskew_points
@@ -109,35 +110,59 @@ class ClassCells:
         return np.where(best > 0, self.classes[first], 0).astype(np.int64)
 
 
+def _axis_bits(xyz: np.ndarray, inv_voxel: np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """Per axis, the lowest voxel index and the bits the axis's extent in voxels needs."""
+    lowest = np.empty(3, dtype=np.int64)
+    bits = np.empty(3, dtype=np.int64)
+    for j in range(3):
+        # float32 products and floor, as in _pack_keys: both are monotonic, so the extremes map to
+        # the lowest and highest voxel index.
+        lo = int(np.floor(xyz[j].min() * inv_voxel))
+        hi = int(np.floor(xyz[j].max() * inv_voxel))
+        lowest[j] = lo
+        bits[j] = (hi - lo).bit_length()
+    return lowest, bits
+
+
+@njit(cache=True)
+def _pack_keys(xyz, classes, inv_voxel, lowest, bits, index_bits):  # pragma: no cover - compiled
+    """int64 key of each point: voxel index per axis (``bits[j]`` bits each), class, then (when
+    ``index_bits`` > 0) the point's own index, so that sorting the keys sorts the points."""
+    n = xyz.shape[1]
+    key = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        k = np.int64(0)
+        for j in range(3):
+            k = (k << bits[j]) | (np.int64(np.floor(xyz[j, i] * inv_voxel)) - lowest[j])
+        k = (k << CLASS_BITS) | np.int64(classes[i])
+        if index_bits > 0:
+            k = (k << index_bits) | i
+        key[i] = k
+    return key
+
+
 def _sorted_keys(xyz: np.ndarray, classes: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """(voxel, class) keys in ascending order and the permutation that sorts them.
+    """(voxel, class) keys in ascending order and the permutation that sorts them (stable: a
+    group's points stay in input order).
 
     Each axis gets only the bits its extent needs, so the point index usually fits in the low bits of
     the same int64: one in-place ``sort`` then replaces the (slower) ``argsort``."""
     n = xyz.shape[1]
-    key = np.zeros(n, dtype=np.int64)
-    key_bits = CLASS_BITS
-    for j in range(3):
-        scaled = xyz[j] * (1.0 / voxel)
-        k = np.floor(scaled, out=scaled).astype(np.int64)
-        k -= k.min()
-        bits = int(k.max()).bit_length()
-        key_bits += bits
-        if key_bits > 63:
-            raise ValueError(f"points span too many {voxel} m voxels to key them in 64 bits")
-        key <<= bits
-        key |= k
-    key <<= CLASS_BITS
-    key |= np.asarray(classes, np.int64)
+    inv_voxel = np.float32(1.0 / voxel)
+    lowest, bits = _axis_bits(xyz, inv_voxel)
+    key_bits = CLASS_BITS + int(bits.sum())
+    if key_bits > 63:
+        raise ValueError(f"points span too many {voxel} m voxels to key them in 64 bits")
+    classes = np.asarray(classes, dtype=np.int64)
     index_bits = max(int(n - 1).bit_length(), 1)
     if key_bits + index_bits <= 63:
-        key <<= index_bits
-        key |= np.arange(n, dtype=np.int64)
+        key = _pack_keys(xyz, classes, inv_voxel, lowest, bits, index_bits)
         key.sort()
         order = key & ((1 << index_bits) - 1)
         key >>= index_bits
         return key, order
-    order = np.argsort(key)
+    key = _pack_keys(xyz, classes, inv_voxel, lowest, bits, 0)
+    order = np.argsort(key, kind="stable")
     return key[order], order
 
 
@@ -149,9 +174,41 @@ def _run_starts(sorted_values: np.ndarray) -> np.ndarray:
     return starts
 
 
+@njit(cache=True)
+def _group_sums(key, order, xyz, weights):  # pragma: no cover - compiled
+    """Per run of equal ``key`` (sorted): the key, the total weight and the weighted mean position.
+
+    One pass in sorted order; within a group the points come in input order (``_sorted_keys`` is
+    stable), and each sum is float64 over float32 products, as ``np.bincount`` of the products
+    would add them."""
+    n = key.shape[0]
+    m = 1
+    for t in range(1, n):
+        if key[t] != key[t - 1]:
+            m += 1
+    group_key = np.empty(m, dtype=np.int64)
+    total = np.zeros(m)
+    sums = np.zeros((3, m))
+    g = -1
+    for t in range(n):
+        if t == 0 or key[t] != key[t - 1]:
+            g += 1
+            group_key[g] = key[t]
+        i = order[t]
+        w = weights[i]
+        total[g] += w
+        for j in range(3):
+            sums[j, g] += xyz[j, i] * w
+    means = np.empty((3, m), dtype=np.float32)
+    for j in range(3):
+        for g in range(m):
+            means[j, g] = sums[j, g] / total[g]
+    return group_key, total, means
+
+
 def aggregate(xyz: np.ndarray, classes: np.ndarray, weights: np.ndarray, voxel: float) -> ClassCells:
     """Group weighted, classified points (``xyz`` of shape (3, N)) by (voxel, class)."""
-    xyz = np.asarray(xyz, dtype=np.float32)
+    xyz = np.ascontiguousarray(xyz, dtype=np.float32)
     n = xyz.shape[1]
     if n == 0:
         e = np.zeros(0)
@@ -161,17 +218,7 @@ def aggregate(xyz: np.ndarray, classes: np.ndarray, weights: np.ndarray, voxel: 
     if not np.isfinite(xyz).all():
         raise ValueError("non-finite point coordinates")
     key, order = _sorted_keys(xyz, classes, voxel)
-    run_starts = _run_starts(key)
-    group_key = key[run_starts]
-    # Each point's cell, in input order: sums by bincount need no gathered copy of the points.
-    cell_of = np.empty(n, dtype=np.intp)
-    cell_of[order] = np.cumsum(run_starts) - 1
-    w = np.asarray(weights, np.float32)
-    m = len(group_key)
-    total = np.bincount(cell_of, weights=w, minlength=m)
-    means = np.empty((3, m), dtype=np.float32)
-    for j in range(3):
-        means[j] = np.bincount(cell_of, weights=xyz[j] * w, minlength=m) / total
+    group_key, total, means = _group_sums(key, order, xyz, np.asarray(weights, np.float32))
     return ClassCells(
         means,
         (group_key & ((1 << CLASS_BITS) - 1)).astype(np.uint8),

@@ -167,3 +167,25 @@ def test_sweep_motion_is_the_step_from_the_previous_scan_only():
     off = SweepMotion(enabled=False)
     off.step(0, at(0.0, 0.0))
     assert off.step(1, at(1.0, 0.0)) is None
+
+
+def test_aggregation_without_room_for_the_point_index_in_the_key():
+    """Points spread over kilometres at centimetre voxels leave no key bits for the point index:
+    the slower argsort path must group them the same way."""
+    from regrace_slam.submaps import _sorted_keys, aggregate
+
+    rng = np.random.default_rng(8)
+    n = 5000
+    centres = rng.uniform(-2000.0, 2000.0, (3, n)).astype(np.float32)
+    xyz = np.concatenate([centres, centres + np.float32(0.001)], axis=1)  # two points per voxel
+    weights = np.concatenate([np.ones(n), np.full(n, 3.0)]).astype(np.float32)
+    key, order = _sorted_keys(xyz, np.zeros(2 * n, np.int64), 0.01)
+    assert order.shape == (2 * n,) and np.all(np.diff(key) >= 0)
+    cells = aggregate(xyz, np.zeros(2 * n, np.int64), weights, 0.01)
+    assert len(cells) == cells.num_voxels and cells.weights.sum() == pytest.approx(4 * n)
+    # Most voxels hold both points (the 1 mm offset rarely crosses a voxel boundary); their mean is
+    # the weighted one, 0.75 mm from the first point.
+    paired = cells.weights == 4.0
+    assert paired.sum() > 0.6 * n
+    dist, _ = cKDTree(centres.T.astype(np.float64) + 0.00075).query(cells.xyz[:, paired].T.astype(np.float64))
+    assert dist.max() < 5e-4
