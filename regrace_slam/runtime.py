@@ -1,8 +1,8 @@
 """Process settings for the numeric work: thread-pool limits and the allocator.
 
 On a small, busy machine the thread pools of torch and OpenBLAS run many times slower than one
-thread (measured here: farthest point sampling 25x, a submap fusion 3x); the pipeline's own stage
-threads are the parallelism."""
+thread (measured here: a submap fusion 3x); the pipeline's own stage threads are the
+parallelism."""
 
 from __future__ import annotations
 
