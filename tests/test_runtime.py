@@ -51,7 +51,13 @@ def test_an_interrupt_stops_the_thread_before_it_propagates():
         time.sleep(0.2)  # the caller must wait for this before it re-raises
         seen.append("stopped")
 
-    threading.Timer(0.3, signal.raise_signal, (signal.SIGINT,)).start()
-    with pytest.raises(KeyboardInterrupt):
-        run_in_thread(work, "interrupted")
+    # Python's Ctrl-C handler: a process started in the background of a shell without job control
+    # inherits SIGINT ignored, and Python then installs none.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Timer(0.3, signal.raise_signal, (signal.SIGINT,)).start()
+        with pytest.raises(KeyboardInterrupt):
+            run_in_thread(work, "interrupted")
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert seen == ["stopped"]
