@@ -29,8 +29,7 @@ def weighted_covariances(offsets: np.ndarray, valid: np.ndarray) -> np.ndarray:
     entries are then element-wise passes over contiguous (Q, k) arrays, several times faster than a
     batched (Q, 3, k) @ (Q, k, 3) product. ``valid`` (Q, k) masks missing neighbours (objects with
     fewer than k points)."""
-    ox, oy, oz = offsets
-    dist = np.sqrt(ox * ox + oy * oy + oz * oz)  # the sum of ``geometry.norms3``, bit for bit
+    dist = norms3(np.moveaxis(offsets, 0, -1))  # a view: each axis stays one contiguous (Q, k) pass
     if valid.all():  # the usual case: masking would change nothing
         weights = dist.max(axis=1, keepdims=True) - dist
     else:
@@ -43,7 +42,7 @@ def weighted_covariances(offsets: np.ndarray, valid: np.ndarray) -> np.ndarray:
     else:  # all neighbours at one distance (or a lone point): equal weights
         uniform = valid / np.maximum(valid.sum(axis=1, keepdims=True), 1)
         weights = np.where(positive, weights / np.where(positive, total, 1.0), uniform)
-    cov = np.empty((ox.shape[0], 3, 3))
+    cov = np.empty((offsets.shape[1], 3, 3))
     for i in range(3):
         weighted = weights * offsets[i]
         for j in range(i, 3):

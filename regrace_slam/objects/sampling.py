@@ -76,6 +76,12 @@ def _skip(lower, upper, box, x, y, z, largest):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _farther(value, index, far, far_index):  # pragma: no cover - compiled
+    """Whether (value, index) beats the farthest so far: a larger distance, or the same at a lower index."""
+    return value > far or (value == far and index < far_index)
+
+
+@njit(cache=True)
 def _pruned_fps(points, index, n_samples):  # pragma: no cover - compiled
     """FPS on ``points`` (in Morton order; ``index`` their input indices) from input index 0.
 
@@ -119,17 +125,17 @@ def _pruned_fps(points, index, n_samples):  # pragma: no cover - compiled
                     if d < nearest[t]:
                         nearest[t] = d
                     v = nearest[t]
-                    if v > far or (v == far and index[t] < far_index):
+                    if _farther(v, index[t], far, far_index):
                         far, far_index, far_pos = v, index[t], t
                 b_far[b], b_index[b], b_pos[b] = far, far_index, far_pos
             far, far_index, far_pos = -1.0, n, 0
             for b in range(first, last):
-                if b_far[b] > far or (b_far[b] == far and b_index[b] < far_index):
+                if _farther(b_far[b], b_index[b], far, far_index):
                     far, far_index, far_pos = b_far[b], b_index[b], b_pos[b]
             g_far[g], g_index[g], g_pos[g] = far, far_index, far_pos
         far, far_index, far_pos = -1.0, n, 0
         for g in range(n_groups):
-            if g_far[g] > far or (g_far[g] == far and g_index[g] < far_index):
+            if _farther(g_far[g], g_index[g], far, far_index):
                 far, far_index, far_pos = g_far[g], g_index[g], g_pos[g]
         current = far_pos
     return chosen
