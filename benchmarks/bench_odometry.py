@@ -5,7 +5,12 @@ The steps are KISS-ICP's own (``KissOdometry.register`` runs them one by one). I
 counted on a copy of each registration by chaining single-iteration calls from the same initial
 guess until the step is under KISS-ICP's convergence criterion, so the run itself is untouched.
 
-    .venv/bin/python benchmarks/bench_odometry.py SEQUENCE_DIR [--scans 150] [--no-iterations]
+    .venv/bin/python benchmarks/bench_odometry.py SEQUENCE_DIR [--start 0] [--scans 150] [--no-iterations]
+
+An ICP iteration searches the local map around every source point, so its cost grows with the map:
+the first scans of a sequence, registered against a map still filling up, are the cheapest of all.
+``--start`` begins mid-sequence (the map then fills within the first ~100 m), and the local map's
+size is printed next to the iteration cost.
 
 ``--all-cores`` instead runs KISS-ICP as the pipeline's front-end configures it (thread pool on every
 core), reading included, and prints its end-to-end rate and CPU: the ceiling of a full SLAM run, whose
@@ -46,34 +51,37 @@ def count_iterations(odom: KissOdometry, source: np.ndarray, one_step, criterion
     return cap
 
 
-def all_cores(sequence: str, scans: int) -> None:
+def all_cores(sequence: str, start: int, scans: int) -> None:
     cfg = preset_config("cpu")
     seq = open_sequence(sequence, **cfg.input.reader_options())
     cfg = resolve_deskew(cfg, seq.motion_compensated)
-    n = min(scans, len(seq))
+    scan_ids = range(start, min(start + scans, len(seq)))
+    n = len(scan_ids)
     odom = KissOdometry(cfg.odometry)
     ticks0, stolen0 = cpu_ticks()
     t0, cpu0 = time.perf_counter(), time.process_time()
-    for i in range(n):
+    for i in scan_ids:
         odom.register(seq.frame(i))
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     ticks1, stolen1 = cpu_ticks()
     steal = (stolen1 - stolen0) / max(ticks1 - ticks0, 1)
     print(
-        f"KISS-ICP on the thread pool, {n} scans, reading included: {n / wall:.2f} scans/s "
-        f"({wall:.0f} s), {1e3 * cpu / n:.0f} ms of CPU a scan, {100 * steal:.0f} % of the CPU stolen"
+        f"KISS-ICP on the thread pool, scans {start}-{start + n - 1}, reading included: "
+        f"{n / wall:.2f} scans/s ({wall:.0f} s), {1e3 * cpu / n:.0f} ms of CPU a scan, "
+        f"{100 * steal:.0f} % of the CPU stolen"
     )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sequence")
+    ap.add_argument("--start", type=int, default=0, help="first scan")
     ap.add_argument("--scans", type=int, default=150)
     ap.add_argument("--no-iterations", action="store_true", help="skip counting ICP iterations")
     ap.add_argument("--all-cores", action="store_true", help="end-to-end rate on the thread pool")
     args = ap.parse_args()
     if args.all_cores:
-        all_cores(args.sequence, args.scans)
+        all_cores(args.sequence, args.start, args.scans)
         return
 
     from kiss_icp.registration import Registration
@@ -82,13 +90,14 @@ def main() -> None:
     cfg.odometry.max_num_threads = 1
     seq = open_sequence(args.sequence, **cfg.input.reader_options())
     cfg = resolve_deskew(cfg, seq.motion_compensated)
-    n = min(args.scans, len(seq))
+    scan_ids = range(args.start, min(args.start + args.scans, len(seq)))
+    n = len(scan_ids)
     odom = KissOdometry(cfg.odometry)
     one_step = Registration(1, cfg.odometry.convergence_criterion, 1)
     seconds = dict.fromkeys(("read", "prepare+deskew", "registration", "update"), 0.0)
-    iterations, sources = [], []
+    iterations, sources, map_points = [], [], []
     ticks0, stolen0 = cpu_ticks()
-    for i in range(n):
+    for i in scan_ids:
         t0 = time.perf_counter()
         frame = seq.frame(i)
         t1 = time.perf_counter()
@@ -96,7 +105,7 @@ def main() -> None:
         t2 = time.perf_counter()
         pose = odom._align(source)
         t3 = time.perf_counter()
-        if not args.no_iterations and i > 0:
+        if not args.no_iterations and i > args.start:
             iterations.append(count_iterations(odom, source, one_step, cfg.odometry.convergence_criterion))
         t4 = time.perf_counter()
         odom._advance(downsampled, snap_pose(pose, cfg.odometry.snap_m, cfg.odometry.snap_rad))
@@ -104,14 +113,19 @@ def main() -> None:
         for key, dt in zip(seconds, (t1 - t0, t2 - t1, t3 - t2, t5 - t4)):
             seconds[key] += dt
         sources.append(len(source))
+        map_points.append(len(odom._icp.local_map.point_cloud()))
     ticks1, stolen1 = cpu_ticks()
     total = sum(seconds.values())
     steal = (stolen1 - stolen0) / max(ticks1 - ticks0, 1)
-    print(f"KISS-ICP on one thread, {n} scans ({100 * steal:.0f} % of the CPU stolen meanwhile)")
+    last = args.start + n - 1
+    print(f"KISS-ICP on one thread, scans {args.start}-{last} ({100 * steal:.0f} % of the CPU stolen)")
     for key, s in seconds.items():
         print(f"  {key:<20} {1e3 * s / n:7.1f} ms/scan")
     print(f"  {'total':<20} {1e3 * total / n:7.1f} ms/scan = {n / total:.2f} scans/s")
-    print(f"  source points a scan: {np.mean(sources):.0f}")
+    print(
+        f"  source points a scan: {np.mean(sources):.0f}; local map: {np.mean(map_points):.0f} points "
+        f"on average, {map_points[-1]} after the last scan"
+    )
     if iterations:
         it = np.asarray(iterations)
         print(
