@@ -51,11 +51,20 @@ def count_iterations(odom: KissOdometry, source: np.ndarray, one_step, criterion
     return cap
 
 
-def all_cores(sequence: str, start: int, scans: int) -> None:
+def open_scans(sequence: str, start: int, scans: int, threads: int | None = None):
+    """The pipeline's configuration (deskewing decided for the sequence), the sequence and the scan
+    range to time; ``threads`` overrides KISS-ICP's thread count."""
     cfg = preset_config("cpu")
+    if threads is not None:
+        cfg.odometry.max_num_threads = threads
     seq = open_sequence(sequence, **cfg.input.reader_options())
-    cfg = resolve_deskew(cfg, seq.motion_compensated)
-    scan_ids = range(start, min(start + scans, len(seq)))
+    if not 0 <= start < len(seq):
+        raise SystemExit(f"{sequence}: --start {start} is outside its {len(seq)} scans")
+    return resolve_deskew(cfg, seq.motion_compensated), seq, range(start, min(start + scans, len(seq)))
+
+
+def all_cores(sequence: str, start: int, scans: int) -> None:
+    cfg, seq, scan_ids = open_scans(sequence, start, scans)
     n = len(scan_ids)
     odom = KissOdometry(cfg.odometry)
     ticks0, stolen0 = cpu_ticks()
@@ -86,11 +95,7 @@ def main() -> None:
 
     from kiss_icp.registration import Registration
 
-    cfg = preset_config("cpu")
-    cfg.odometry.max_num_threads = 1
-    seq = open_sequence(args.sequence, **cfg.input.reader_options())
-    cfg = resolve_deskew(cfg, seq.motion_compensated)
-    scan_ids = range(args.start, min(args.start + args.scans, len(seq)))
+    cfg, seq, scan_ids = open_scans(args.sequence, args.start, args.scans, threads=1)
     n = len(scan_ids)
     odom = KissOdometry(cfg.odometry)
     one_step = Registration(1, cfg.odometry.convergence_criterion, 1)
