@@ -13,8 +13,10 @@ the main source of noise in these figures.
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -43,6 +45,7 @@ def cpu_ticks() -> tuple[int, int]:
 
 def stage_times(seq_dir: str, n: int) -> None:
     cfg = preset_config("cpu")
+    cfg.odometry.max_num_threads = 1  # KISS-ICP too runs on one core here
     seq = open_sequence(seq_dir, **cfg.input.reader_options())
     cfg = resolve_deskew(cfg, seq.motion_compensated)
     labelled = bool(seq.has_labels)
@@ -85,9 +88,10 @@ def stage_times(seq_dir: str, n: int) -> None:
         print(f"  {key:<11} {1e3 * seconds / n:7.1f} ms/scan   ({side})")
     f = sum(total[k] for k in front) / n
     b = sum(v for k, v in total.items() if k not in front) / n
+    # KISS-ICP splits its iterations over both cores, so the bound is the work shared by two cores.
     print(
         f"  front-end {1e3 * f:.1f} ms/scan, loop stages {1e3 * b:.1f} ms/scan: "
-        f"two cores at best {1.0 / max(f, b):.1f} scans/s"
+        f"two cores at best {2.0 / (f + b):.1f} scans/s"
     )
 
 
@@ -141,8 +145,12 @@ def main() -> None:
     reuse_freed_memory()  # as SlamPipeline.run does
     kiss_rate = None
     if not args.skip_stages:
-        stage_times(args.sequence, args.scans)
-        kiss_rate = kiss_icp_alone(args.sequence, args.scans)
+        # KISS-ICP fixes its thread count once per process, at its first registration object (a
+        # static TBB limit), so the one-core stages and KISS-ICP on its pool each get a fresh process.
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+            pool.submit(stage_times, args.sequence, args.scans).result()
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+            kiss_rate = pool.submit(kiss_icp_alone, args.sequence, args.scans).result()
     end_to_end(args.sequence, args.scans, kiss_rate)
 
 

@@ -57,6 +57,9 @@ class OdometryConfig(Section):
     max_num_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
     max_num_threads: int = Field(0, ge=0, description="KISS-ICP threads (0: all cores)")
+    # KISS-ICP applies the thread count of the first registration a process creates to every later
+    # one (a static TBB limit): the pipeline's front-end and reader, each a process of its own, get
+    # theirs; a second value in the same process is ignored.
     # KISS-ICP's thread pool sums in a varying order, so the last bits of its poses change from run
     # to run (up to 6e-14 m measured), and voxel and cluster boundaries downstream turn that into
     # different objects and loops. Each pose is snapped to this grid before it enters KISS-ICP's state
