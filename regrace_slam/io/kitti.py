@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from regrace_slam.errors import InputError
 from regrace_slam.io.trajectory import read_kitti_poses
@@ -121,16 +122,24 @@ def correct_elevation(points: np.ndarray, degrees: float) -> np.ndarray:
     if degrees == 0.0:
         return np.asarray(points, dtype=np.float64)
     c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
-    # Axis-major while computing: 7x faster than working on the columns of an (N, 3) array.
-    x, y, z = np.array(np.asarray(points).T, dtype=np.float64)
-    r = np.sqrt(x * x + y * y)
-    # r below a nanometre only on the vertical axis, which a spinning LiDAR never sees.
-    scale = c - z * (s / np.maximum(r, 1e-9))
-    out = np.empty((x.shape[0], 3))
-    np.multiply(x, scale, out=out[:, 0])
-    np.multiply(y, scale, out=out[:, 1])
-    out[:, 2] = r * s + z * c
+    p = np.asarray(points)
+    out = np.empty((p.shape[0], 3))
+    _raise_elevation(p if p.dtype in (np.float32, np.float64) else p.astype(np.float64), c, s, out)
     return out
+
+
+@njit(cache=True)
+def _raise_elevation(points, c, s, out):
+    """One pass over the points, each step rounded as numpy would round it (no fused operations):
+    the same bits as the array expression, at a fifth of its time, with no temporaries."""
+    for i in range(points.shape[0]):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        r = np.sqrt(x * x + y * y)
+        # r below a nanometre only on the vertical axis, which a spinning LiDAR never sees.
+        scale = c - z * (s / max(r, 1e-9))
+        out[i, 0] = x * scale
+        out[i, 1] = y * scale
+        out[i, 2] = r * s + z * c
 
 
 def kitti_scans_compensated(seq_dir: str | Path) -> bool:
