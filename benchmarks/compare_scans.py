@@ -1,0 +1,76 @@
+"""How much of the scene simulated scans see, next to real scans taken at the same poses.
+
+An ICP iteration's cost grows with the number of source points and with the local map, both set by
+how many voxels a scan reaches into; this prints, scan by scan, the 1 m voxels each occupies (KISS-ICP's
+map voxel on KITTI), the 1.5 m voxels (its source grid, one point each), the 90th percentile of range
+and the share of points beyond 50 m, for the real scans in ``REAL_DIR`` and the simulated scans of
+the same frame numbers in ``SIM_DIR`` (a simulated route around the same trajectory).
+
+    .venv/bin/python benchmarks/compare_scans.py SIM_DIR REAL_DIR
+
+e.g. ``/tmp/k00/sequences/00 ../shared/data/kitti/real/00`` (the route simulated around
+``poses/00.txt``, and the real scans of KITTI 00 in ../shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from regrace_slam.io.kitti import read_bin  # noqa: E402
+
+MAX_RANGE_M = 100.0  # KISS-ICP's default range filter
+
+
+def extent(path: Path) -> tuple[int, int, float, float]:
+    """(1 m voxels, 1.5 m voxels, 90th percentile range in m, share beyond 50 m) of one scan."""
+    xyz = read_bin(path)[:, :3].astype(np.float64)
+    r = np.linalg.norm(xyz, axis=1)
+    xyz, r = xyz[r < MAX_RANGE_M], r[r < MAX_RANGE_M]
+    voxels = [len(np.unique(np.floor(xyz / size).astype(np.int64), axis=0)) for size in (1.0, 1.5)]
+    return voxels[0], voxels[1], float(np.percentile(r, 90)), float((r > 50.0).mean())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sim", type=Path, help="simulated KITTI-layout sequence folder")
+    ap.add_argument("real", type=Path, help="folder of real scans (its velodyne/ or the scans themselves)")
+    args = ap.parse_args()
+    real_dir = args.real / "velodyne" if (args.real / "velodyne").is_dir() else args.real
+    real = sorted(real_dir.glob("*.bin"))
+    if not real:
+        raise SystemExit(f"{real_dir}: no .bin scans")
+    rows = []
+    heads = ("1 m voxels", "1.5 m voxels", "range p90 (m)", "beyond 50 m")
+    print(f"{'frame':>6}  " + "  ".join(f"{h:>{w}}" for h, w in zip(heads, (17, 17, 15, 15), strict=True)))
+    pair = "{:>8} {:>8}  "
+    print(f"{'':>6}  " + (2 * pair).format("real", "sim", "real", "sim") + 2 * "   real     sim  ")
+    for path in real:
+        sim = args.sim / "velodyne" / path.name
+        if not sim.is_file():
+            print(f"{path.stem}: no simulated scan {sim}", file=sys.stderr)
+            continue
+        a, b = extent(path), extent(sim)
+        rows.append((a, b))
+        print(
+            f"{path.stem:>6}  {a[0]:8d} {b[0]:8d}  {a[1]:8d} {b[1]:8d}  {a[2]:7.1f} {b[2]:7.1f}  "
+            f"{100 * a[3]:6.1f}% {100 * b[3]:6.1f}%"
+        )
+    if not rows:
+        raise SystemExit("no frame in both folders")
+    real_v, sim_v = (np.array([row[k][0] for row in rows], dtype=float) for k in (0, 1))
+    real_s, sim_s = (np.array([row[k][1] for row in rows], dtype=float) for k in (0, 1))
+    print(
+        f"mean over {len(rows)} frames: 1 m voxels {real_v.mean():.0f} real, {sim_v.mean():.0f} simulated "
+        f"({sim_v.mean() / real_v.mean():.2f}x); 1.5 m voxels {sim_s.mean() / real_s.mean():.2f}x; "
+        f"per frame {np.min(sim_v / real_v):.2f}-{np.max(sim_v / real_v):.2f}x"
+    )
+
+
+if __name__ == "__main__":
+    main()
