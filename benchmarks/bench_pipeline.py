@@ -136,6 +136,14 @@ def end_to_end(seq_dir: str, n: int, kiss_rate: float | None) -> None:
     print("  " + ", ".join(f"{k} {v:.1f}" for k, v in result.timing_ms.items()))
 
 
+def in_fresh_process(fn, *args):
+    """``fn(*args)`` in a spawned process. KISS-ICP fixes its thread count once per process, at its
+    first registration object (a static TBB limit), so the one-core stages and KISS-ICP on its pool
+    cannot share one."""
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sequence", help="KITTI-layout sequence folder (e.g. one made by regrace-slam simulate)")
@@ -145,12 +153,8 @@ def main() -> None:
     reuse_freed_memory()  # as SlamPipeline.run does
     kiss_rate = None
     if not args.skip_stages:
-        # KISS-ICP fixes its thread count once per process, at its first registration object (a
-        # static TBB limit), so the one-core stages and KISS-ICP on its pool each get a fresh process.
-        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-            pool.submit(stage_times, args.sequence, args.scans).result()
-        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-            kiss_rate = pool.submit(kiss_icp_alone, args.sequence, args.scans).result()
+        in_fresh_process(stage_times, args.sequence, args.scans)
+        kiss_rate = in_fresh_process(kiss_icp_alone, args.sequence, args.scans)
     end_to_end(args.sequence, args.scans, kiss_rate)
 
 

@@ -63,12 +63,14 @@ def main() -> None:
         )
     if not rows:
         raise SystemExit("no frame in both folders")
-    real_v, sim_v = (np.array([row[k][0] for row in rows], dtype=float) for k in (0, 1))
-    real_s, sim_s = (np.array([row[k][1] for row in rows], dtype=float) for k in (0, 1))
+    stats = np.array(rows, dtype=float)  # (frames, real / simulated, statistic)
+    real_v, sim_v = stats[:, 0, 0], stats[:, 1, 0]
+    per_frame = sim_v / real_v
     print(
         f"mean over {len(rows)} frames: 1 m voxels {real_v.mean():.0f} real, {sim_v.mean():.0f} simulated "
-        f"({sim_v.mean() / real_v.mean():.2f}x); 1.5 m voxels {sim_s.mean() / real_s.mean():.2f}x; "
-        f"per frame {np.min(sim_v / real_v):.2f}-{np.max(sim_v / real_v):.2f}x"
+        f"({sim_v.mean() / real_v.mean():.2f}x); 1.5 m voxels "
+        f"{stats[:, 1, 1].mean() / stats[:, 0, 1].mean():.2f}x; "
+        f"per frame {per_frame.min():.2f}-{per_frame.max():.2f}x"
     )
 
 
