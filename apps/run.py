@@ -85,6 +85,7 @@ def run_slam(
     resume: bool,
     write_map: bool = True,
     preset: str = "cpu",
+    odometry: tuple[Path, str, str] | None = None,
 ) -> dict:
     from regrace_slam.config import load_config
     from regrace_slam.io.folder import open_sequence
@@ -100,8 +101,15 @@ def run_slam(
         cfg.model.weights = str(weights)
     sequence = open_sequence(sequence_dir, **cfg.input.reader_options())
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
+    odometry_poses = None
+    if odometry is not None:
+        from regrace_slam.io.trajectory import read_odometry
+
+        path, fmt, frame = odometry
+        odometry_poses = read_odometry(path, len(sequence), fmt, frame, sequence.calib)
     mode = "labels" if sequence.has_labels and cfg.input.labels != "none" else "label-free objects"
-    console.print(f"[bold]regrace-slam run[/] {sequence_dir} -> {out}  ({n} scans, {mode})")
+    source = f", odometry from {odometry[0]}" if odometry is not None else ""
+    console.print(f"[bold]regrace-slam run[/] {sequence_dir} -> {out}  ({n} scans, {mode}{source})")
     out.mkdir(parents=True, exist_ok=True)
     with _progress() as progress:
         task = progress.add_task("SLAM", total=n, rate="", info="")
@@ -117,7 +125,7 @@ def run_slam(
             )
 
         pipeline = SlamPipeline(cfg, out_dir=out, resume=resume, progress=update)
-        result = pipeline.run(sequence, max_scans=n)
+        result = pipeline.run(sequence, max_scans=n, odometry=odometry_poses)
         progress.update(task, completed=n)
         map_task = progress.add_task("map", total=n, rate="", info="") if write_map else None
         metrics = write_outputs(
@@ -157,11 +165,19 @@ def register(app: typer.Typer) -> None:
         resume: bool = typer.Option(False, "--resume", help="continue from the cached odometry and submaps"),
         no_map: bool = typer.Option(False, "--no-map", help="skip writing map.ply"),
         preset: str = typer.Option("cpu", "--preset", help="cpu (sized for a few cores) or reference"),
+        odometry: Path = typer.Option(
+            None, "--odometry", help="one pose per scan from this file instead of KISS-ICP's"
+        ),
+        odometry_format: str = typer.Option("kitti", "--odometry-format", help="kitti | tum"),
+        odometry_frame: str = typer.Option(
+            "lidar", "--odometry-frame", help="lidar | camera (KITTI's left camera; needs calib.txt)"
+        ),
     ) -> None:
         """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs."""
         if labels is not None and labels not in ("gt", "predicted", "none", "auto"):
             raise InputError(None, f"--labels must be gt, predicted or none, not {labels!r}")
-        run_slam(sequence_dir, out, config, weights, labels, n, resume, write_map=not no_map, preset=preset)
+        external = (odometry, odometry_format, odometry_frame) if odometry is not None else None
+        run_slam(sequence_dir, out, config, weights, labels, n, resume, not no_map, preset, odometry=external)
 
     @app.command("demo")
     def demo_command(

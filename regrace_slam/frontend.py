@@ -73,10 +73,11 @@ def _send_error(out_q, err: BaseException) -> None:
         out_q.put(("error", RuntimeError("".join(traceback.format_exception(err)))))
 
 
-def _reader_main(cfg: Config, sequence, n: int, out_q, fusion_conn) -> None:
-    """Body of the reader process: each scan read and prepared for KISS-ICP (``KissOdometry.prepare``),
-    then sent to the front-end with its seconds of work; what fusion needs goes to the loop stages
-    (through ``fusion_conn``, first, so that it is there whenever the front-end's pose is)."""
+def _reader_main(cfg: Config, sequence, n: int, out_q, fusion_conn, prepare: bool = True) -> None:
+    """Body of the reader process: each scan read and prepared for KISS-ICP (``KissOdometry.prepare``;
+    not when every pose is known), then sent to the front-end with its seconds of work; what fusion
+    needs goes to the loop stages (through ``fusion_conn``, first, so that it is there whenever the
+    front-end's pose is)."""
     from threadpoolctl import threadpool_limits
 
     from regrace_slam.odometry import KissOdometry
@@ -90,7 +91,7 @@ def _reader_main(cfg: Config, sequence, n: int, out_q, fusion_conn) -> None:
             for i in range(n):
                 t0 = time.perf_counter()
                 frame = sequence.frame(i)
-                work = prep.prepare(frame)
+                work = prep.prepare(frame) if prepare else None
                 fusion_conn.send((i, _for_fusion(frame)))
                 out_q.put(("scan", (i, work, time.perf_counter() - t0)))
     except KeyboardInterrupt:
@@ -109,7 +110,8 @@ def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, s
     try:
         with threadpool_limits(limits=1):
             odo_cache = OdometryCache(*cache_spec) if cache_spec is not None else None
-            odom = KissOdometry(cfg.odometry)
+            # Every pose known (given odometry, a complete cache): KISS-ICP has nothing to do.
+            odom = KissOdometry(cfg.odometry) if cached_poses.shape[0] < n else None
             tracker = WindowTracker(cfg.submaps)
             seconds = {"odometry": 0.0}
             for i in range(n):
@@ -119,7 +121,9 @@ def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, s
                     return
                 _, work, read_seconds = payload
                 t0 = time.perf_counter()
-                if i < cached_poses.shape[0]:
+                if odom is None:
+                    pose = cached_poses[i]
+                elif i < cached_poses.shape[0]:
                     pose = cached_poses[i]
                     odom.replay_prepared(work, pose)
                 else:
@@ -130,10 +134,11 @@ def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, s
                 seconds["odometry"] += read_seconds + time.perf_counter() - t0
                 out_q.put(("scan", (i, pose, closed, keep_from)))
                 scans_done.value = i + 1
+            poses = np.asarray(odom.poses) if odom is not None else np.asarray(cached_poses[:n])
             if odo_cache is not None:
-                odo_cache.save(odom.poses)
+                odo_cache.save(poses)
             out_q.put(("scan", (-1, None, tracker.finish(), None)))
-            out_q.put(("done", FrontendResult(np.asarray(odom.poses), seconds)))
+            out_q.put(("done", FrontendResult(poses, seconds)))
     except KeyboardInterrupt:
         pass
     except BaseException as err:
@@ -180,7 +185,7 @@ class Frontend:
         self._scans_done = ctx.Value("q", 0)
         self._reader = ctx.Process(
             target=_reader_main,
-            args=(cfg, sequence, n, scans, self._fusion_out),
+            args=(cfg, sequence, n, scans, self._fusion_out, cached_poses.shape[0] < n),
             name="regrace-reader",
             daemon=True,
         )

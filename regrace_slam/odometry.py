@@ -121,11 +121,17 @@ def for_sequence(cfg: OdometryConfig, sequence) -> OdometryConfig:
     return cfg.model_copy(update={"deskew": deskew})
 
 
-def odometry_fingerprint(cfg: OdometryConfig, sequence, n_scans: int) -> str:
+def odometry_fingerprint(cfg: OdometryConfig, sequence, n_scans: int, external=None) -> str:
     """Identifies what a cache was computed from, so a changed config or sequence (or the correction
-    applied to its scans as they are read) invalidates it."""
+    applied to its scans as they are read) invalidates it; ``external`` poses (odometry from
+    elsewhere) stand in for KISS-ICP's and are part of it."""
+    content = {}
+    if external is not None:
+        poses = np.ascontiguousarray(np.asarray(external, dtype=np.float64)[:n_scans])
+        content["external"] = hashlib.sha256(poses.tobytes()).hexdigest()
     payload = json.dumps(
         {
+            **content,
             "cfg": for_sequence(cfg, sequence).model_dump(mode="json"),
             "root": str(Path(sequence.root).resolve()),
             "n": n_scans,

@@ -70,3 +70,26 @@ def plot_errors(
     ax.legend()
     ax.set_title(title)
     save_figure(fig, path)
+
+
+def plot_drift_sweep(path: str | Path, levels: list[dict], title: str = "") -> None:
+    """ATE of the odometry and of SLAM against the added drift (``drift.json``'s levels), with the
+    share of true loops the back-end kept."""
+    x = np.array([lv["odometry"]["kitti_t_err_pct"] or 0.0 for lv in levels])
+    odo = np.array([lv["odometry"]["ate_rmse_m"] for lv in levels])
+    slam = np.array([lv["slam"]["ate_rmse_m"] for lv in levels])
+    kept = [lv["loops"]["true_kept_share"] for lv in levels]
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    ax.plot(x, odo, "o-", color="tab:orange", label="odometry")
+    ax.plot(x, slam, "o-", color="tab:blue", label="SLAM")
+    ax.set_ylabel("ATE RMSE [m]")
+    ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    ax.set_title(title)
+    ax2.bar(x, [0.0 if k is None else k for k in kept], width=0.06 * max(x.max(), 1.0), color="tab:green")
+    ax2.axhline(0.9, color="0.4", ls="--", lw=0.8)
+    ax2.set_ylim(0, 1.05)
+    ax2.set_ylabel("true loops kept")
+    ax2.set_xlabel("odometry KITTI t_err [%]")
+    save_figure(fig, path)

@@ -62,10 +62,10 @@ def poses_from_values(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
 class PoseGraph:
     """The back-end's pose graph. Typical use, once per submap::
 
-        graph.add_submap(submap.id, odom_pose)
-        handle = graph.add_loop(query_id, candidate_id, T_query_candidate, information)
-        removed = graph.update()          # iSAM2 step (+ GNC verification when configured)
-        poses = graph.estimate()          # {submap id: T_world_submap}
+    graph.add_submap(submap.id, odom_pose)
+    handle = graph.add_loop(query_id, candidate_id, T_query_candidate, information)
+    removed = graph.update()          # iSAM2 step (+ GNC verification when configured)
+    poses = graph.estimate()          # {submap id: T_world_submap}
     """
 
     def __init__(self, cfg: BackendConfig | None = None):

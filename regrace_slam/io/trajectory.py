@@ -58,3 +58,56 @@ def write_tum_poses(path: str | Path, timestamps: np.ndarray, poses: np.ndarray)
     rows = np.column_stack([np.asarray(timestamps, dtype=np.float64), poses[:, :3, 3], quat])
     with atomic_open(path) as fh:
         np.savetxt(fh, rows, fmt="%.9f")
+
+
+ODOMETRY_FORMATS = ("kitti", "tum")
+ODOMETRY_FRAMES = ("lidar", "camera")
+
+
+def read_odometry(
+    path: str | Path,
+    n_scans: int,
+    fmt: str = "kitti",
+    frame: str = "lidar",
+    calib: np.ndarray | None = None,
+) -> np.ndarray:
+    """(n_scans, 4, 4) T_world_scan in the LiDAR frame, from a trajectory file with one pose per scan
+    (any odometry a user has, in KITTI or TUM format, LiDAR or KITTI camera frame).
+
+    The file is checked as a whole so that a bad one fails before any work: one pose per scan,
+    finite values, rotation blocks that are rotations; a camera-frame file needs the sequence's
+    calibration (``calib``: velodyne -> camera)."""
+    from regrace_slam.io.kitti import velo_poses_from_camera
+
+    path = Path(path)
+    if fmt not in ODOMETRY_FORMATS:
+        raise InputError(path, f"odometry format must be one of {', '.join(ODOMETRY_FORMATS)}, not {fmt!r}")
+    if frame not in ODOMETRY_FRAMES:
+        raise InputError(path, f"odometry frame must be one of {', '.join(ODOMETRY_FRAMES)}, not {frame!r}")
+    if not path.is_file():
+        raise InputError(path, "odometry file not found")
+    poses = read_kitti_poses(path) if fmt == "kitti" else read_tum_poses(path)[1]
+    if poses.shape[0] != n_scans:
+        raise InputError(path, f"{poses.shape[0]} poses for a sequence of {n_scans} scans (one per scan)")
+    if not np.all(np.isfinite(poses)):
+        raise InputError(path, f"non-finite pose value on line {_first_line(~np.isfinite(poses))}")
+    R = poses[:, :3, :3]
+    orthogonality = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    bad = (orthogonality > 1e-4) | (np.linalg.det(R) < 0)
+    if np.any(bad):
+        line = int(np.flatnonzero(bad)[0]) + 1
+        raise InputError(
+            path, f"line {line}: the rotation block is not a rotation (not orthonormal with det +1)"
+        )
+    if frame == "camera":
+        if calib is None:
+            raise InputError(
+                path, "a camera-frame odometry needs the sequence's calib.txt (velodyne -> camera)"
+            )
+        poses = velo_poses_from_camera(poses, calib)
+    # Start at the identity, as KISS-ICP's poses do: everything downstream takes the first scan as world.
+    return np.linalg.inv(poses[0]) @ poses
+
+
+def _first_line(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))[0]) + 1

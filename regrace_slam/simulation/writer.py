@@ -75,4 +75,3 @@ class SequenceWriter:
             for f in folder.glob(f"*{ext}"):
                 if f.stem.isdigit() and int(f.stem) >= n_scans:
                     f.unlink()
-
