@@ -1,5 +1,6 @@
-"""``regrace-slam evaluate place-recognition | registration``: the paper's loop-closure evaluation of
-a sequence with ground-truth poses (DESIGN.md section 5), written as JSON and PNG plots."""
+"""``regrace-slam evaluate place-recognition | registration | drift``: the paper's loop-closure
+evaluation of a sequence with ground-truth poses (DESIGN.md section 5), and the drift sweep, written
+as JSON, Markdown and PNG plots."""
 
 from __future__ import annotations
 
@@ -193,6 +194,60 @@ def registration(
     return result
 
 
+def drift(
+    sequence_dir: Path,
+    out: Path,
+    config_file: Path | None,
+    weights: Path | None,
+    levels: list[float],
+    seed: int,
+    false_loops: float,
+    resume: bool,
+    max_scans: int | None,
+) -> dict:
+    from apps.run import preset_config
+    from regrace_slam.config import load_config
+    from regrace_slam.evaluation.drift_sweep import run_drift_sweep
+    from regrace_slam.io.folder import open_sequence
+
+    cfg = load_config(config_file, base=preset_config("cpu"))
+    if weights is not None:
+        if not weights.is_file():
+            raise InputError(weights, "weights file not found")
+        cfg.model.weights = str(weights)
+    sequence = open_sequence(sequence_dir, **cfg.input.reader_options())
+    n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
+    with _progress() as progress:
+        run_task = progress.add_task("SLAM run", total=n)
+        level_task = progress.add_task("drift levels", total=len(levels) + 1)
+        report = run_drift_sweep(
+            sequence,
+            out,
+            cfg,
+            levels,
+            seed,
+            false_loops,
+            resume,
+            max_scans=n,
+            progress=lambda state: progress.update(run_task, completed=state["scans"]),
+            on_levels=lambda k: progress.advance(level_task, k),
+        )
+        progress.update(run_task, completed=n)
+    console.print((out / "drift.md").read_text())
+    console.print(f"wrote {out / 'drift.json'}, {out / 'drift.md'} and {out / 'drift.png'}")
+    return report
+
+
+def _levels(text: str) -> list[float]:
+    try:
+        levels = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(None, f"--levels must be comma-separated percentages, not {text!r}") from None
+    if not levels or any(v <= 0 for v in levels):
+        raise InputError(None, f"--levels must be positive percentages, not {text!r}")
+    return levels
+
+
 def register(app: typer.Typer) -> None:
     evaluate = typer.Typer(
         help="Loop-closure evaluation against ground truth (the paper's protocols).", no_args_is_help=True
@@ -234,3 +289,21 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Success rate (RTE <= 2 m, RRE <= 5 deg) and mean errors over submap pairs within 20 m."""
         registration(sequence_dir, out, config, weights, stride, min_gap, max_pairs)
+
+    @evaluate.command("drift")
+    def drift_command(
+        sequence_dir: Path = typer.Argument(..., help="sequence folder with ground-truth poses"),
+        out: Path = out_opt,
+        config: Path = cfg_opt,
+        weights: Path = w_opt,
+        levels: str = typer.Option("0.25,0.5,1,2,4", "--levels", help="added drift, KITTI t_err in %"),
+        seed: int = typer.Option(0, "--seed", help="seed of the drift (and of the wrong loops)"),
+        false_loops: float = typer.Option(
+            0.0, "--false-loops", min=0.0, max=100.0, help="add this share (%) of wrong loops"
+        ),
+        resume: bool = typer.Option(False, "--resume", help="reuse the run in OUT/run"),
+        n: int = typer.Option(None, "-n", min=2, help="only the first N scans"),
+    ) -> None:
+        """Loops kept and drift removed as the odometry drifts more: one run, then the loop stages
+        and the back-end again on odometry with a seeded drift of each level."""
+        drift(sequence_dir, out, config, weights, _levels(levels), seed, false_loops, resume, n)

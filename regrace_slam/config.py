@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -205,6 +206,50 @@ class RegistrationConfig(Section):
 
 class BackendConfig(Section):
     prior_sigmas: list[float] = Field([1e-3] * 6, min_length=6, max_length=6)
+    odometry_noise: Literal["drift", "fixed"] = Field(
+        "drift",
+        description="drift: each odometry edge's sigmas are the drift budget over its length "
+        "(drift_translation_pct, drift_rotation_deg_100m), so a long chain can bend as far as real "
+        "odometry drifts; fixed: odometry_sigmas per edge (optionally scaled with distance)",
+    )
+    drift_translation_pct: float = Field(
+        2.0,
+        gt=0,
+        description="odometry translation drift budget, % of the distance travelled: KISS-ICP "
+        "averages 0.5 % on real KITTI (00-10), S-PTAM 1.5 % on KITTI 00; the budget covers both with "
+        "room to spare",
+    )
+    drift_rotation_deg_100m: float = Field(
+        1.0,
+        gt=0,
+        description="odometry rotation drift budget, deg per 100 m (S-PTAM 0.56 and ORB-SLAM2 0.25 on "
+        "KITTI 00; KISS-ICP about 0.2 over KITTI)",
+    )
+    drift_scale_pct: float = Field(
+        0.6,
+        gt=0,
+        description="odometry path-length error budget, % of each edge's length: most translational "
+        "drift is heading error integrated over the path, which the rotation sigmas carry; the real "
+        "KITTI 00 estimates in ../shared err in path length by 0.2-0.5 % over 500-frame stretches",
+    )
+    pcm_verification: bool = Field(
+        True,
+        description="before GNC, keep only loops that agree with the odometry and with each other to "
+        "within the drift budget over the distance between them (pairwise consistency, "
+        "backend.consistency); loops set aside come back when they agree again",
+    )
+    consistency_gate: float = Field(
+        3.0,
+        gt=0,
+        description="the consistency check allows this many times the drift budget: the budget is a "
+        "typical rate, and drift over one stretch can run several times the average",
+    )
+    consistency_floor_m: float = Field(
+        0.5, gt=0, description="translation disagreement allowed at zero distance (registration error)"
+    )
+    consistency_floor_deg: float = Field(
+        1.0, gt=0, description="rotation disagreement allowed at zero distance (registration error)"
+    )
     # (roll, pitch, yaw in rad, x, y, z in m): GTSAM's Pose3 order, rotation first. Per edge of one
     # submap stride (10 m): twice the spread of KISS-ICP's errors over a stride, as measured on the
     # simulated KITTI-00 route (benchmarks/bench_loop_bound.py prints them for any run with ground
@@ -226,6 +271,14 @@ class BackendConfig(Section):
     # Re-solve with GNC after each update that brought new loops and drop loops whose weight is zero.
     gnc_verification: bool = True
     gnc_loss: Literal["gm", "tls"] = "tls"
+    gnc_start: Literal["least_squares", "estimate"] = Field(
+        "least_squares",
+        description="where GNC starts: the plain least-squares solution with the loops that passed so "
+        "far, or the current (kernel-weighted, incremental) estimate. A kernel scaled to a loop's "
+        "centimetre noise mutes a loop that closes metres of drift, so from the estimate GNC judges "
+        "true loops at a map that never moved towards them and drops them (evaluate drift: no true "
+        "loop of the demo town survives 2 % drift that way)",
+    )
     gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 quantile of an inlier's cost")
     gnc_max_iterations: int = Field(100, ge=1)
     # A batch of more than gnc_gate_min_loops unverified loops is first gated: loops whose cost at the
@@ -238,6 +291,25 @@ class BackendConfig(Section):
     relinearize_threshold: float = Field(0.1, gt=0)
     relinearize_skip: int = Field(10, ge=1)
     extra_iterations: int = Field(0, ge=0, description="further iSAM2 iterations after each update")
+
+    def drift_sigmas(self, distance_m: float) -> np.ndarray:
+        """Sigmas (rotation rad x3, translation m x3) of an odometry edge of this length under the
+        drift budget (never shorter than odometry_min_distance_m)."""
+        d = max(distance_m, self.odometry_min_distance_m)
+        rot = np.radians(self.drift_rotation_deg_100m) / 100.0 * d
+        trans = self.drift_scale_pct / 100.0 * d
+        return np.array([rot] * 3 + [trans] * 3)
+
+    def drift_budget(self):
+        """The drift budget as the consistency check takes it."""
+        from regrace_slam.backend.consistency import DriftBudget
+
+        return DriftBudget(
+            translation_rate=self.consistency_gate * self.drift_translation_pct / 100.0,
+            rotation_rate=self.consistency_gate * np.radians(self.drift_rotation_deg_100m) / 100.0,
+            floor_m=self.consistency_floor_m,
+            floor_rad=np.radians(self.consistency_floor_deg),
+        )
 
 
 class SimulationConfig(Section):

@@ -223,3 +223,91 @@ def test_pipeline_from_python_without_main_guard(tiny, weights, tmp_path):
     res = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.count("scans 25") == 1
+
+
+def test_external_odometry_from_a_run_gives_that_run(run_dir, tiny, weights, tmp_path):
+    """The poses a KISS-ICP run wrote, given back with --odometry (either frame), give its result."""
+    for name, frame in (("poses_odometry.txt", "lidar"), ("poses_odometry_camera.txt", "camera")):
+        out = tmp_path / frame
+        res = _cli(
+            "run", str(tiny), "--out", str(out), "--weights", str(weights), "--no-map",
+            "--odometry", str(run_dir / name), "--odometry-frame", frame, timeout=900,
+        )  # fmt: skip
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+        assert "odometry from" in res.stdout
+        np.testing.assert_allclose(
+            np.loadtxt(out / "poses_odometry.txt"), np.loadtxt(run_dir / "poses_odometry.txt"), atol=1e-6
+        )
+        np.testing.assert_allclose(
+            np.loadtxt(out / "poses_slam.txt"), np.loadtxt(run_dir / "poses_slam.txt"), atol=1e-6
+        )
+        assert (out / "loops.csv").read_text() == (run_dir / "loops.csv").read_text()
+
+
+@pytest.mark.parametrize(
+    "damage, problem",
+    [
+        ("drop", "poses for a sequence of"),
+        ("nan", "non-finite"),
+        ("shear", "not a rotation"),
+        ("camera", "needs the sequence's calib.txt"),
+    ],
+)
+def test_bad_odometry_file_is_one_error_line(run_dir, tiny, weights, tmp_path, damage, problem):
+    rows = np.loadtxt(run_dir / "poses_odometry.txt")
+    seq = tiny
+    frame = "lidar"
+    if damage == "drop":
+        rows = rows[:-1]
+    elif damage == "nan":
+        rows[5, 3] = np.nan
+    elif damage == "shear":
+        rows[7, 1] += 0.2
+    else:  # a folder of scans has no calibration to take camera-frame poses into the LiDAR frame
+        seq = tmp_path / "scans"
+        seq.mkdir()
+        for f in sorted((tiny / "velodyne").glob("*.bin")):
+            (seq / f.name).symlink_to(f)
+        frame = "camera"
+    path = tmp_path / "odometry.txt"
+    np.savetxt(path, rows)
+    out = tmp_path / "out"
+    res = _cli(
+        "run", str(seq), "--out", str(out), "--weights", str(weights),
+        "--odometry", str(path), "--odometry-frame", frame, timeout=300,
+    )  # fmt: skip
+    assert res.returncode != 0
+    lines = [line for line in res.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and problem in lines[0] and str(path) in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
+    assert not (out / "poses_slam.txt").exists()
+
+
+def test_drift_sweep_on_tiny(run_dir, tiny, weights, tmp_path):
+    """evaluate drift reuses a run (--resume), perturbs its odometry to each level and re-runs the
+    loop stages and the back-end on the same submaps."""
+    import shutil
+
+    out = tmp_path / "sweep"
+    shutil.copytree(run_dir, out / "run")
+    res = _cli(
+        "evaluate", "drift", str(tiny), "--out", str(out), "--weights", str(weights),
+        "--levels", "0.5,2", "--false-loops", "10", "--resume", timeout=900,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    report = json.loads((out / "drift.json").read_text())
+    levels = report["levels"]
+    assert [lv["level_pct"] for lv in levels] == [0.0, 0.5, 2.0]
+    for lv in levels[1:]:
+        assert lv["added_t_err_pct"] == pytest.approx(lv["level_pct"], rel=0.05)
+    ates = [lv["odometry"]["ate_rmse_m"] for lv in levels]
+    assert ates[0] < ates[1] < ates[2]
+    # The submaps are the run's: the same loops are found at every level.
+    assert len({lv["loops"]["found"] for lv in levels}) == 1
+    assert report["false_loops"] and all(
+        lv["loops"]["injected"] == len(report["false_loops"]) for lv in levels
+    )
+    for lv in levels:
+        assert lv["loops"]["false_kept"] == 0
+    assert (out / "drift.md").read_text().count("\n| ") == 4  # header row and three levels
+    assert (out / "drift.png").stat().st_size > 0

@@ -14,6 +14,12 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from regrace_slam.backend.consistency import (
+    LoopSet,
+    largest_consistent_set,
+    odometry_consistent,
+    pairwise_consistent,
+)
 from regrace_slam.backend.noise import (
     diagonal_sigmas,
     gaussian_from_information,
@@ -21,6 +27,13 @@ from regrace_slam.backend.noise import (
     with_kernel,
 )
 from regrace_slam.config import BackendConfig
+
+LIVE = "accepted"
+INCONSISTENT_ODOMETRY = "inconsistent with the odometry"
+INCONSISTENT_LOOPS = "inconsistent with other loops"
+REMOVED_GNC = "removed by GNC verification"
+REMOVED_BY_CALLER = "removed"
+REMOVAL_REASONS = (INCONSISTENT_ODOMETRY, INCONSISTENT_LOOPS, REMOVED_GNC)
 
 
 @dataclass(eq=False)
@@ -34,6 +47,11 @@ class LoopClosure:
     T_query_candidate: np.ndarray  # (4, 4)
     information: np.ndarray  # (6, 6), rotation then translation
     weight: float = 1.0
+    status: str = LIVE  # LIVE, or why verification took it out (one of REMOVAL_REASONS)
+
+    @property
+    def live(self) -> bool:
+        return self.status == LIVE
 
 
 def _chi2inv(probability: float, dof: int) -> float:
@@ -81,11 +99,16 @@ class PoseGraph:
         self._fixed_slots: dict[int, int] = {}
         self._loops: dict[int, LoopClosure] = {}  # live loops
         self._loop_slots: dict[int, int] = {}
-        self._removed: list[LoopClosure] = []
+        self._removed: list[LoopClosure] = []  # by GNC, for good
+        self._set_aside: dict[int, LoopClosure] = {}  # by the consistency check, until it agrees again
+        self._pairwise_cache = np.ones((0, 0), dtype=bool)  # over _pairwise_handles
+        self._pairwise_handles: list[int] = []
+        self._pairwise_cache_index: dict[int, int] = {}
         self._next_handle = 0
         self._unverified: set[int] = set()
         self._node_ids: list[int] = []
         self._odom: dict[int, np.ndarray] = {}
+        self._path: dict[int, float] = {}  # odometry path length from the first node (m)
         self._guess: dict[int, np.ndarray] = {}  # initial value of nodes not yet committed
         self._cached_estimate: gtsam.Values | None = gtsam.Values()
 
@@ -97,6 +120,8 @@ class PoseGraph:
         return gtsam.ISAM2(params)
 
     def _odometry_noise(self, distance_m: float) -> gtsam.noiseModel.Base:
+        if self.cfg.odometry_noise == "drift":
+            return diagonal_sigmas(self.cfg.drift_sigmas(distance_m))
         sigmas = np.asarray(self.cfg.odometry_sigmas, dtype=np.float64)
         if self.cfg.odometry_scale_with_distance:
             # Random-walk drift: the variance grows linearly with the distance travelled.
@@ -121,9 +146,11 @@ class PoseGraph:
         if not self._node_ids:
             factor = gtsam.PriorFactorPose3(submap_id, pose, diagonal_sigmas(self.cfg.prior_sigmas))
             guess = odom_pose
+            self._path[submap_id] = 0.0
         else:
             prev = self._node_ids[-1]
             delta = np.linalg.inv(self._odom[prev]) @ odom_pose
+            self._path[submap_id] = self._path[prev] + float(np.linalg.norm(delta[:3, 3]))
             if odometry_information is not None:
                 noise = gaussian_from_information(odometry_information)
             else:
@@ -177,6 +204,7 @@ class PoseGraph:
         if handle not in self._loops:
             raise KeyError(f"no live loop with handle {handle}")
         loop = self._loops.pop(handle)
+        loop.status = REMOVED_BY_CALLER
         self._unverified.discard(handle)
         if handle in self._loop_slots:
             self._pending_removals.append(self._loop_slots.pop(handle))
@@ -195,9 +223,77 @@ class PoseGraph:
     # ---------------------------------------------------------------- solving
     def update(self) -> list[LoopClosure]:
         """One iSAM2 update with everything added or removed since the last one (plus
-        ``cfg.extra_iterations`` further iSAM2 iterations). With ``cfg.gnc_verification`` and new
-        loops, the loops are then verified; returns the loops that verification removed."""
-        return self._update(verify=self.cfg.gnc_verification)
+        ``cfg.extra_iterations`` further iSAM2 iterations). New loops are verified first, in named
+        steps: the consistency check (``select_consistent``, with ``cfg.pcm_verification``), then
+        GNC (``verify_loops``, with ``cfg.gnc_verification``). Returns the loops taken out."""
+        if not self._node_ids:
+            return []
+        taken_out = self.select_consistent() if self.cfg.pcm_verification and self._unverified else []
+        return taken_out + self._update(verify=self.cfg.gnc_verification)
+
+    def select_consistent(self) -> list[LoopClosure]:
+        """The consistency check (``backend.consistency``) over every loop not removed by GNC: live
+        loops outside the largest consistent set are set aside, set-aside loops inside it come
+        back. Returns the loops set aside now."""
+        loops = sorted([*self._loops.values(), *self._set_aside.values()], key=lambda lp: lp.handle)
+        if not loops:
+            return []
+        budget = self.cfg.drift_budget()
+        loop_set = LoopSet(
+            np.stack([self._odom[lp.query_id] for lp in loops]),
+            np.stack([self._odom[lp.candidate_id] for lp in loops]),
+            np.array([self._path[lp.query_id] for lp in loops]),
+            np.array([self._path[lp.candidate_id] for lp in loops]),
+            np.stack([lp.T_query_candidate for lp in loops]),
+        )
+        odometry_ok = odometry_consistent(loop_set, budget)
+        pairwise = self._pairwise(loops, loop_set, budget)
+        keep = np.zeros(len(loops), dtype=bool)
+        candidates = np.flatnonzero(odometry_ok)
+        if candidates.size:
+            keep[candidates] = largest_consistent_set(pairwise[np.ix_(candidates, candidates)])
+        taken_out = []
+        for loop, ok, kept in zip(loops, odometry_ok, keep, strict=True):
+            if kept and not loop.live:
+                self._restore(loop)
+            elif not kept and loop.live:
+                self.remove_loop(loop)
+                self._set_aside[loop.handle] = loop
+                taken_out.append(loop)
+            if not kept:
+                loop.status = INCONSISTENT_LOOPS if ok else INCONSISTENT_ODOMETRY
+                loop.weight = 0.0
+        return taken_out
+
+    def _pairwise(self, loops: list[LoopClosure], loop_set: LoopSet, budget) -> np.ndarray:
+        """The pairwise consistency of ``loops`` (sorted by handle), computing only the rows of loops
+        not seen before: odometry measurements never change, so earlier entries still hold."""
+        handles = [lp.handle for lp in loops]
+        index = {h: k for k, h in enumerate(handles)}
+        known = [h for h in self._pairwise_handles if h in index]
+        new_rows = np.array(
+            [index[h] for h in handles if h not in self._pairwise_cache_index], dtype=np.int64
+        )
+        out = np.ones((len(loops), len(loops)), dtype=bool)
+        if known:
+            old = np.array([self._pairwise_cache_index[h] for h in known])
+            pos = np.array([index[h] for h in known])
+            out[np.ix_(pos, pos)] = self._pairwise_cache[np.ix_(old, old)]
+        if new_rows.size:
+            rows = pairwise_consistent(loop_set, budget, new_rows)
+            out[new_rows, :] = rows
+            out[:, new_rows] = rows.T
+        self._pairwise_cache, self._pairwise_handles = out, handles
+        self._pairwise_cache_index = index
+        return out
+
+    def _restore(self, loop: LoopClosure) -> None:
+        del self._set_aside[loop.handle]
+        loop.status, loop.weight = LIVE, 1.0
+        self._loops[loop.handle] = loop
+        self._pending_factors.add(self._loop_factor(loop, robust=True))
+        self._pending_slots.append(("loop", loop.handle))
+        self._unverified.add(loop.handle)
 
     def _update(self, verify: bool) -> list[LoopClosure]:
         if not self._node_ids:
@@ -281,7 +377,7 @@ class PoseGraph:
             graph.add(self._loop_factor(self._loops[h], robust=False))
         if not handles:
             for loop in gated:
-                loop.weight = 0.0
+                loop.weight, loop.status = 0.0, REMOVED_GNC
             self._rebuild(self._estimate)
             self._removed.extend(gated)
             return gated
@@ -292,7 +388,11 @@ class PoseGraph:
         params.setKnownInliers(list(range(len(self._fixed))))
         if self.cfg.gnc_max_iterations != 100:  # gtsam's default; it warns on any change
             params.setMaxIterations(self.cfg.gnc_max_iterations)
-        optimizer = gtsam.GncLMOptimizer(graph, self._estimate, params)
+        # See BackendConfig.gnc_start.
+        start = self._estimate
+        if self.cfg.gnc_start == "least_squares":
+            start = gtsam.LevenbergMarquardtOptimizer(graph, start, lm).optimize()
+        optimizer = gtsam.GncLMOptimizer(graph, start, params)
         optimizer.setInlierCostThresholds(threshold)
         solution = optimizer.optimize()
         weights = np.asarray(optimizer.getWeights()).ravel()[len(self._fixed) :]
@@ -300,6 +400,7 @@ class PoseGraph:
         for h, w in zip(handles, weights, strict=True):
             self._loops[h].weight = float(w)
             if w < 0.5:
+                self._loops[h].status = REMOVED_GNC
                 removed.append(self._loops.pop(h))
                 self._loop_slots.pop(h, None)
         if gated:
@@ -309,7 +410,7 @@ class PoseGraph:
                     loop.weight = 1.0
                     self._loops[loop.handle] = loop
                 else:
-                    loop.weight = 0.0
+                    loop.weight, loop.status = 0.0, REMOVED_GNC
                     removed.append(loop)
         self._rebuild(solution)
         self._removed.extend(removed)
@@ -361,9 +462,9 @@ class PoseGraph:
 
     @property
     def removed_loops(self) -> list[LoopClosure]:
-        """Every loop verification has removed so far (``update`` and ``verify_loops`` also return
-        each call's own)."""
-        return list(self._removed)
+        """Every loop verification has taken out and that is out now: removed by GNC, or set aside
+        by the consistency check (``update`` and ``verify_loops`` also return each call's own)."""
+        return [*self._removed, *sorted(self._set_aside.values(), key=lambda lp: lp.handle)]
 
     def estimate(self) -> dict[int, np.ndarray]:
         """The current optimized T_world_submap of every committed submap."""

@@ -10,8 +10,9 @@ small white part. It is applied to every relative motion of a trajectory and the
 again, so a drifted trajectory is smooth where the original is.
 
 ``drift_to_level`` scales the seeded profile so that the *added* drift (perturbed against the
-original, KITTI's metric) reaches ``level_pct`` of translational error, with the rotational error
-in the proportion ``rotation_ratio`` (deg/100 m per % of t_err).
+original, KITTI's metric) reaches ``level_pct`` of translational error, a share ``scale_share`` of
+it from the scale error alone; the rotational error follows (``benchmarks/bench_drift_model.py``
+compares its proportion with real KITTI 00 estimates).
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ import numpy as np
 
 from regrace_slam.evaluation.trajectory import kitti_errors
 
-# KISS-ICP's published KITTI 00-10 average is 0.50 % t_err; its rotation error there is about a third
-# of that figure in deg/100 m, which is the proportion the sweep uses by default.
-KISS_ICP_ROTATION_RATIO = 0.34
+# Share of the translational drift that a scale error makes on its own. Real KITTI 00 estimates
+# (../shared: S-PTAM 1.49 % t_err, ORB-SLAM2 0.70 %) have path-length errors of 0.2-0.5 % over
+# 500-frame stretches, a third of their t_err or less; the rest comes from heading and attitude.
+SCALE_SHARE = 0.3
 
 
 @dataclass(frozen=True)
@@ -42,7 +44,7 @@ def seeded_profile(step_lengths: np.ndarray, seed: int, correlation_m: float = 3
     s = np.asarray(step_lengths, dtype=np.float64)
     # Heading drifts most, pitch next, roll least (a spinning LiDAR's narrow vertical field of view
     # pins roll and pitch less well than yaw, but the ground plane pins both).
-    weights = np.array([0.25, 0.5, 1.0, 1.0])  # roll, pitch, yaw, scale
+    weights = np.array([0.2, 0.35, 1.0, 1.0])  # roll, pitch, yaw, scale
     mean = rng.normal(size=4) * weights
     wander = np.zeros((len(s), 4))
     state = rng.normal(size=4) * weights
@@ -91,13 +93,14 @@ def drift_to_level(
     poses: np.ndarray,
     level_pct: float,
     seed: int = 0,
-    rotation_ratio: float = KISS_ICP_ROTATION_RATIO,
+    scale_share: float = SCALE_SHARE,
     correlation_m: float = 300.0,
 ) -> Drift:
-    """The trajectory drifted so that its KITTI t_err against the original is about ``level_pct``,
-    and its r_err about ``rotation_ratio * level_pct`` deg/100 m (rotation first, then the scale
-    error makes up the rest of the translational error)."""
+    """The trajectory drifted so that its KITTI t_err against the original is about ``level_pct``:
+    a scale error worth ``scale_share`` of that level on its own, the rest from the rotation biases."""
     poses = np.asarray(poses, dtype=np.float64)
+    if level_pct <= 0:
+        return Drift(poses.copy(), 0.0, 0.0, 0.0, 0.0)
     step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     profile = seeded_profile(step, seed, correlation_m)
 
@@ -106,24 +109,18 @@ def drift_to_level(
         t, r = kitti_errors(drifted, poses)
         return drifted, t, r
 
-    if level_pct <= 0:
-        return Drift(poses.copy(), 0.0, 0.0, 0.0, 0.0)
-    _, t_unit, r_unit = errors(1e-5, 0.0)
-    if not np.isfinite(r_unit) or r_unit <= 0:
+    t_scale = errors(0.0, 1e-2)[1]
+    t_rot = errors(1e-4, 0.0)[1]
+    if not (np.isfinite(t_scale) and np.isfinite(t_rot)) or t_rot <= 0:
         raise ValueError("the trajectory is too short for KITTI's 100-800 m segments")
-    g_rot = 1e-5 * rotation_ratio * level_pct / r_unit
-    drifted, t, r = errors(g_rot, 0.0)
-    if t > level_pct:  # rotation alone drifts more than asked: scale it down to the level
-        g_rot *= level_pct / t
-        drifted, t, r = errors(g_rot, 0.0)
-        return Drift(drifted, t, r, g_rot, 0.0)
-    lo, hi = 0.0, 0.02 * level_pct
-    while errors(g_rot, hi)[1] < level_pct:
+    g_scale = 1e-2 * scale_share * level_pct / max(t_scale, 1e-12)
+    lo, hi = 0.0, 2e-4 * level_pct / t_rot
+    while errors(hi, g_scale)[1] < level_pct:
         hi *= 2.0
-    for _ in range(20):  # bisection on the scale gain; t_err grows with it
+    for _ in range(30):  # bisection on the rotation gain; t_err grows with it
         mid = 0.5 * (lo + hi)
-        drifted, t, r = errors(g_rot, mid)
-        if abs(t - level_pct) < 0.01 * level_pct:
+        drifted, t, r = errors(mid, g_scale)
+        if abs(t - level_pct) < 0.005 * level_pct:
             break
         lo, hi = (mid, hi) if t < level_pct else (lo, mid)
-    return Drift(drifted, t, r, g_rot, mid)
+    return Drift(drifted, t, r, mid, g_scale)

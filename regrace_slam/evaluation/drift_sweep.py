@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from regrace_slam.config import Config
-from regrace_slam.evaluation.drift import KISS_ICP_ROTATION_RATIO, drift_to_level
+from regrace_slam.evaluation.drift import SCALE_SHARE, drift_to_level
 from regrace_slam.evaluation.trajectory import ate_rmse, kitti_errors
 from regrace_slam.loops.closer import LoopCloser, LoopRecord
 from regrace_slam.loops.database import Retrieval
@@ -194,7 +194,7 @@ def sweep_levels(
     levels: list[float],
     seed: int = 0,
     false_loops_pct: float = 0.0,
-    rotation_ratio: float = KISS_ICP_ROTATION_RATIO,
+    scale_share: float = SCALE_SHARE,
     progress=None,
 ) -> tuple[list[LevelResult], list[FalseLoop]]:
     """Level 0 (the run's own odometry) and every level of ``levels``; see the module docstring."""
@@ -208,12 +208,12 @@ def sweep_levels(
         false_loops = choose_false_loops(cfg, submaps, truth, count, info, seed + 1)
     results = []
     for level in [0.0, *levels]:
-        drift = drift_to_level(odometry, level, seed, rotation_ratio) if level > 0 else None
+        drift = drift_to_level(odometry, level, seed, scale_share) if level > 0 else None
         odo = drift.poses if drift is not None else odometry
         closer, slam, injected = replay_loop_stages(cfg, odo, submaps, truth, false_loops)
         injected_ids = {id(lp) for lp in injected}
         detected = [lp for lp in closer.loops if id(lp) not in injected_ids]
-        found = [lp for lp in detected if lp.accepted or lp.reason == "removed by GNC verification"]
+        found = [lp for lp in detected if lp.handle is not None]  # registration accepted them
         results.append(
             LevelResult(
                 level_pct=level,

@@ -169,19 +169,17 @@ class LoopCloser:
             record.rte_m, record.rre_deg = loop_error(record.transform, np.linalg.inv(q) @ c)
 
     def _mark_removed(self, removed: list[LoopClosure]) -> list[LoopRecord]:
-        out = []
-        for loop in removed:
-            record = self._records.get(loop.handle)
-            if record is not None and record.accepted:
-                record.accepted = False
-                record.reason = "removed by GNC verification"
-                out.append(record)
-        return out
+        """Bring every record in line with its loop's state in the graph (verification can also
+        bring a loop back); returns the records of the loops taken out by this update."""
+        for record in self._records.values():
+            record.accepted = record.handle.live
+            record.reason = record.handle.status
+        return [self._records[lp.handle] for lp in removed if lp.handle in self._records]
 
     @property
     def removed(self) -> list[LoopRecord]:
-        """Every loop the back-end's verification has taken out so far."""
-        return [lp for lp in self.loops if lp.reason == "removed by GNC verification"]
+        """The loops that registration accepted and the back-end's verification has taken out."""
+        return [lp for lp in self.loops if lp.handle is not None and not lp.handle.live]
 
     def _timed(self, key: str):
         return _Stopwatch(self.seconds, key)

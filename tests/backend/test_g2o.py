@@ -37,7 +37,7 @@ def test_parking_garage_incremental_isam2_ends_at_the_batch_optimum():
     problem = read_g2o(posegraph_file("parking-garage.g2o"))
     _, batch_error = solve_batch(problem)
     ids, odometry, loops = odometry_chain(problem)
-    graph = PoseGraph(BackendConfig(robust_kernel="none", gnc_verification=False))
+    graph = PoseGraph(BackendConfig(robust_kernel="none", gnc_verification=False, pcm_verification=False))
     by_node: dict[int, list] = {}
     for a, b, T, info in loops:
         by_node.setdefault(max(a, b), []).append((a, b, T, info))

@@ -44,7 +44,9 @@ LOOP_INFO = np.diag([1e4, 1e4, 1e4, 1e2, 1e2, 1e2])  # rotation first: 0.01 rad,
 
 
 def _plain(**kw) -> BackendConfig:
-    return BackendConfig(robust_kernel="none", gnc_verification=False, **kw)
+    return BackendConfig(
+        robust_kernel="none", gnc_verification=False, pcm_verification=False, odometry_noise="fixed", **kw
+    )
 
 
 def test_loop_convention_is_inverse_query_times_candidate():
@@ -107,7 +109,9 @@ LAP_ODOMETRY_SIGMAS = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]  # the lap's odometry tu
 def _lap_graph(cfg: BackendConfig, false_loop: bool):
     truth = _square_drive()
     odom = _drifted(truth)
-    graph = PoseGraph(cfg.model_copy(update={"odometry_sigmas": LAP_ODOMETRY_SIGMAS}))
+    graph = PoseGraph(
+        cfg.model_copy(update={"odometry_sigmas": LAP_ODOMETRY_SIGMAS, "odometry_noise": "fixed"})
+    )
     for i, T in enumerate(odom):
         graph.add_submap(i, T)
     true_handles = []
@@ -145,7 +149,7 @@ def test_plain_least_squares_is_bent_by_a_false_loop_and_gnc_removes_it():
     plain.update()
     bent = _position_rmse(plain, truth)
 
-    cfg = BackendConfig(extra_iterations=5)  # default kernel and GNC verification
+    cfg = BackendConfig(extra_iterations=5, pcm_verification=False)  # GNC alone: the lap drifts 28 deg/100 m
     graph, truth, _, true_handles, false_handle = _lap_graph(cfg, false_loop=True)
     removed = graph.update()
     assert removed == [false_handle] and graph.removed_loops == [false_handle]
@@ -178,7 +182,7 @@ def test_new_nodes_start_from_the_corrected_map():
 
 
 def test_export_to_g2o_round_trips(tmp_path):
-    graph, *_ = _lap_graph(BackendConfig(gnc_verification=False), false_loop=False)
+    graph, *_ = _lap_graph(BackendConfig(gnc_verification=False, pcm_verification=False), false_loop=False)
     graph.update()
     path = tmp_path / "out" / "graph.g2o"
     graph.to_g2o(path)
@@ -212,7 +216,9 @@ def test_every_configured_kernel_wraps_the_loops(kernel):
     """Each kernel name builds its M-estimator; a loop far from the map weighs less under any of them."""
     import gtsam
 
-    graph, *_ = _lap_graph(BackendConfig(robust_kernel=kernel, gnc_verification=False), false_loop=True)
+    graph, *_ = _lap_graph(
+        BackendConfig(robust_kernel=kernel, gnc_verification=False, pcm_verification=False), false_loop=True
+    )
     graph.update()
     factor = graph.factor_graph(robust=True).at(40 + 3)  # prior + 39 odometry + 3 true loops
     model = factor.noiseModel()
