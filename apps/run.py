@@ -136,10 +136,6 @@ def run_slam(
             write_map=write_map,
             progress=(lambda k: progress.advance(map_task, k)) if write_map else None,
         )
-    run_info = {"sequence_dir": str(Path(sequence_dir).resolve()), "labels": cfg.input.labels, "scans": n}
-    from regrace_slam.io.atomic import atomic_write_text
-
-    atomic_write_text(out / "run.json", json.dumps(run_info, indent=2) + "\n")
     console.print(metrics_table(metrics))
     console.print(f"outputs in {out}")
     return metrics

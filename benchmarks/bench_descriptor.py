@@ -107,6 +107,5 @@ def main() -> None:
     b = collate(places(0, 2, args.objects, 256).objects[:1], 8.0, 256)
     print(f"\n(one submap = {b.num_objects} objects; batching, network and copy-back are all timed)")
 
-
 if __name__ == "__main__":
     main()

@@ -103,25 +103,18 @@ def main() -> None:
     noise = loops[0].noiseModel() if loops else gtsam.noiseModel.Isotropic.Sigma(6, 0.05)
     rows = [
         (f"run's {len(loops)} loops, as measured", loops),
-        (
-            f"run's {len(loops)} loops, measured exactly",
-            [gtsam.BetweenFactorPose3(*f.keys(), exact(*f.keys()), f.noiseModel()) for f in loops],
-        ),
+        (f"run's {len(loops)} loops, measured exactly", [
+            gtsam.BetweenFactorPose3(*f.keys(), exact(*f.keys()), f.noiseModel()) for f in loops
+        ]),
     ]
     times = np.asarray(sequence.times, dtype=np.float64)[anchors]
     dist = np.linalg.norm(truth[:, None, :3, 3] - truth[None, :, :3, 3], axis=2)
     late = times[:, None] - times[None, :] >= cfg.loops.time_exclusion_s
     for radius in args.radius:
         q, c = np.nonzero(late & (dist < radius))
-        rows.append(
-            (
-                f"every revisit within {radius:g} m ({len(q)} loops), exactly",
-                [
-                    gtsam.BetweenFactorPose3(int(a), int(b), exact(a, b), noise)
-                    for a, b in zip(q, c, strict=True)
-                ],
-            )
-        )
+        rows.append((f"every revisit within {radius:g} m ({len(q)} loops), exactly", [
+            gtsam.BetweenFactorPose3(int(a), int(b), exact(a, b), noise) for a, b in zip(q, c, strict=True)
+        ]))
     print(f"{run}: {len(odometry)} scans, {n} submaps; odometry ATE {odo:.4f} m")
     stride = np.stack([gtsam.Pose3.Logmap(exact(*f.keys()).between(f.measured())) for f in chain])
     spread = " ".join(f"{x:.4f}" for x in stride.std(axis=0))

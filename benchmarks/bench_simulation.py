@@ -44,13 +44,8 @@ def time_stages(cfg: SimulationConfig, preset: str | None, poses: Path | None, n
         t_cast += b - a
         t_finish += time.perf_counter() - b
     cpu = (time.process_time() - c0) / n
-    return {
-        "world_s": t_world,
-        "cast_s": t_cast / n,
-        "finish_s": t_finish / n,
-        "cpu_s": cpu,
-        "triangles": world.mesh.n_triangles,
-    }
+    return {"world_s": t_world, "cast_s": t_cast / n, "finish_s": t_finish / n, "cpu_s": cpu,
+            "triangles": world.mesh.n_triangles}
 
 
 def kiss_icp_drift(seq: KittiSequence, max_scans: int | None = None) -> dict:
@@ -73,12 +68,8 @@ def kiss_icp_drift(seq: KittiSequence, max_scans: int | None = None) -> dict:
     t_err, r_err = kitti_errors(est, gt, seq.calib)
     travelled = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
     return {
-        "scans": n,
-        "length_m": travelled,
-        "t_err_pct": t_err,
-        "r_err_deg_per_100m": r_err,
-        "ate_rmse_m": ate_rmse(est, gt),
-        "end_error_m": float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3])),
+        "scans": n, "length_m": travelled, "t_err_pct": t_err, "r_err_deg_per_100m": r_err,
+        "ate_rmse_m": ate_rmse(est, gt), "end_error_m": float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3])),
         "kiss_s_per_scan": elapsed / n,
     }
 
@@ -136,52 +127,40 @@ def main() -> None:
 
     if args.timing_only:
         st = time_stages(cfg, preset, args.kitti_poses)
-        print(
-            f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: "
-            f"cast {st['cast_s']:.3f} s, noise+labels {st['finish_s']:.3f} s, CPU {st['cpu_s']:.3f} s; "
-            f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
-        )
+        print(f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: "
+              f"cast {st['cast_s']:.3f} s, noise+labels {st['finish_s']:.3f} s, CPU {st['cpu_s']:.3f} s; "
+              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         return
     root = args.out / "sequences" / cfg.sequence
     if not (args.reuse and (root / "poses.txt").is_file()):
         t0 = time.perf_counter()
         res = simulate(args.out, cfg, route=preset, trajectory_file=args.kitti_poses, max_scans=args.scans)
         gen = time.perf_counter() - t0
-        print(
-            f"[{name}] generated {res.n_scans} scans in {gen:.1f} s: {gen / res.n_scans:.3f} s per scan "
-            f"(including world building and writing)"
-        )
+        print(f"[{name}] generated {res.n_scans} scans in {gen:.1f} s: {gen / res.n_scans:.3f} s per scan "
+              f"(including world building and writing)")
     info = json.loads((root / "world.json").read_text())
-    print(
-        f"[{name}] route {info['route_length_m']:.0f} m, {info['scans']} scans, "
-        f"{info['revisits']} revisits ({info['same_direction']} same, "
-        f"{info['opposite_direction']} opposite direction); "
-        f"points per scan {info['points_per_scan']}"
-    )
+    print(f"[{name}] route {info['route_length_m']:.0f} m, {info['scans']} scans, "
+          f"{info['revisits']} revisits ({info['same_direction']} same, "
+          f"{info['opposite_direction']} opposite direction); "
+          f"points per scan {info['points_per_scan']}")
     fr = sorted(info["label_fractions"].items(), key=lambda kv: -kv[1])
     print(f"[{name}] label fractions: " + ", ".join(f"{RAW_NAMES.get(int(k), k)} {v:.3f}" for k, v in fr))
 
     st = time_stages(cfg, preset, args.kitti_poses)
-    print(
-        f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: "
-        f"cast {st['cast_s']:.3f} s, noise+labels {st['finish_s']:.3f} s "
-        f"(overlapped with the next cast when generating); CPU time {st['cpu_s']:.3f} s per scan; "
-        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
-    )
+    print(f"[{name}] world {st['world_s']:.1f} s ({st['triangles']} triangles); per scan: "
+          f"cast {st['cast_s']:.3f} s, noise+labels {st['finish_s']:.3f} s "
+          f"(overlapped with the next cast when generating); CPU time {st['cpu_s']:.3f} s per scan; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     seq = KittiSequence(root)
     counts = objects_per_submap(seq)
-    print(
-        f"[{name}] objects per 20 m submap (per-class DBSCAN, >= 800 voxels): {counts}, "
-        f"mean {np.mean(counts):.1f}"
-    )
+    print(f"[{name}] objects per 20 m submap (per-class DBSCAN, >= 800 voxels): {counts}, "
+          f"mean {np.mean(counts):.1f}")
     d = kiss_icp_drift(seq, args.scans)
-    print(
-        f"[{name}] KISS-ICP (default config) over {d['scans']} scans / {d['length_m']:.0f} m: "
-        f"t_err {d['t_err_pct']:.2f} %, r_err {d['r_err_deg_per_100m']:.3f} deg/100 m, "
-        f"ATE {d['ate_rmse_m']:.2f} m, end error {d['end_error_m']:.2f} m, "
-        f"{d['kiss_s_per_scan']:.3f} s per scan"
-    )
+    print(f"[{name}] KISS-ICP (default config) over {d['scans']} scans / {d['length_m']:.0f} m: "
+          f"t_err {d['t_err_pct']:.2f} %, r_err {d['r_err_deg_per_100m']:.3f} deg/100 m, "
+          f"ATE {d['ate_rmse_m']:.2f} m, end error {d['end_error_m']:.2f} m, "
+          f"{d['kiss_s_per_scan']:.3f} s per scan")
     print(f"[{name}] KITTI t_err within the real range 0.3-2 %: {0.3 <= d['t_err_pct'] <= 2.0}")
 
 

@@ -155,4 +155,8 @@ def write_outputs(
         fuse_and_write(out / "map.ply", sequence, result.slam, progress=progress, deskew=deskew)
     metrics = run_metrics(result)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    if sequence is not None:  # what ``regrace-slam map`` needs to fuse the scans again
+        info = {"sequence_dir": str(Path(sequence.root).resolve()), "labels": cfg.input.labels}
+        info["scans"] = int(result.odometry.shape[0])
+        atomic_write_text(out / "run.json", json.dumps(info, indent=2) + "\n")
     return metrics

@@ -127,33 +127,24 @@ class SlamPipeline:
                 objects, descriptor = self._describe(pending, labelled, submap_cache, timer)
                 true_pose = gt[pending.anchor_scan] if gt is not None else None
                 closer.step(pending.id, pending.pose, pending.timestamp, objects, descriptor, true_pose)
-                record = SubmapRecord(
-                    pending.id, pending.anchor_scan, pending.timestamp, pending.pose, len(objects)
+                submaps.append(
+                    SubmapRecord(
+                        pending.id, pending.anchor_scan, pending.timestamp, pending.pose, len(objects)
+                    )
                 )
-                submaps.append(record)
                 if self.on_submap is not None:
-                    self.on_submap(record, objects, descriptor)
+                    self.on_submap(submaps[-1], objects, descriptor)
                 self._report(frontend.scans_done, len(submaps), closer)
             front = frontend.result
         for key, seconds in {**front.seconds, **closer.seconds}.items():
             timer.add(key, seconds)
         slam, submap_slam = self._write_back(front.poses, submaps, closer, timer)
         return SlamResult(
-            sequence=str(sequence.name),
-            scan_times=np.asarray(sequence.times[:n], dtype=np.float64),
-            odometry=front.poses,
-            slam=slam,
-            submaps=submaps,
-            submap_slam_poses=submap_slam,
-            loops=closer.loops,
-            removed_loops=[(lp.query, lp.candidate) for lp in closer.removed],
-            timing_ms=_timing_ms(timer.total, n, len(submaps), len(closer.loops)),
-            wall_s=time.perf_counter() - start_wall,
-            ground_truth=gt,
-            calib=sequence.calib,
-            graph=closer.graph,
-            config=cfg,
-        )
+            str(sequence.name), np.asarray(sequence.times[:n], dtype=np.float64), front.poses, slam,
+            submaps, submap_slam, closer.loops, [(lp.query, lp.candidate) for lp in closer.removed],
+            _timing_ms(timer.total, n, len(submaps), len(closer.loops)), time.perf_counter() - start_wall,
+            gt, sequence.calib, closer.graph, cfg,
+        )  # fmt: skip
 
     # -- steps of a run -------------------------------------------------------------------------------
     def _open(self, sequence, max_scans: int | None):

@@ -311,3 +311,27 @@ def test_drift_sweep_on_tiny(run_dir, tiny, weights, tmp_path):
         assert lv["loops"]["false_kept"] == 0
     assert (out / "drift.md").read_text().count("\n| ") == 4  # header row and three levels
     assert (out / "drift.png").stat().st_size > 0
+
+
+def test_map_rebuilds_a_run_made_from_the_python_api(tiny, weights, tmp_path):
+    """A run written by the library (no command line) is a finished run folder ``map`` can use."""
+    script = tmp_path / "slam.py"
+    out = tmp_path / "api_run"
+    script.write_text(
+        "from pathlib import Path\n"
+        "from regrace_slam.config import Config\n"
+        "from regrace_slam.io.folder import open_sequence\n"
+        "from regrace_slam.outputs import write_outputs\n"
+        "from regrace_slam.pipeline import SlamPipeline\n"
+        "cfg = Config()\n"
+        f"cfg.model.weights = {str(weights)!r}\n"
+        f"seq = open_sequence({str(tiny)!r})\n"
+        f"r = SlamPipeline(cfg).run(seq, max_scans=25)\n"
+        f"write_outputs(Path({str(out)!r}), r, r.config, seq, write_map=False)\n"
+    )
+    res = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert not (out / "map.ply").exists()
+    res = _cli("map", str(out), timeout=300)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert (out / "map.ply").stat().st_size > 0

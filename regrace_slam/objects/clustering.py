@@ -52,7 +52,11 @@ def _point_components(xyz: np.ndarray, eps: float) -> np.ndarray:
 KEY_BITS = 21  # bits per axis of a packed cell key
 # Offsets to 13 of a cell's 26 neighbours, one of each opposite pair (the other sees it back).
 NEIGHBOUR_STEPS = [
-    (dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)
+    (dx, dy, dz)
+    for dx in (-1, 0, 1)
+    for dy in (-1, 0, 1)
+    for dz in (-1, 0, 1)
+    if (dx, dy, dz) > (0, 0, 0)
 ]
 
 

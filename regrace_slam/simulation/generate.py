@@ -33,14 +33,9 @@ class SimulatedSequence:
 
 def lidar_model(cfg: SimulationConfig) -> LidarModel:
     return LidarModel(
-        azimuth_steps=cfg.azimuth_steps,
-        rate_hz=cfg.rate_hz,
-        max_range_m=cfg.max_range_m,
-        min_range_m=cfg.min_range_m,
-        range_noise_m=cfg.range_noise_m,
-        beam_range_bias_m=cfg.beam_range_bias_m,
-        vertical_bias_deg=cfg.vertical_bias_deg,
-        vertical_bias_spread_deg=cfg.vertical_bias_spread_deg,
+        azimuth_steps=cfg.azimuth_steps, rate_hz=cfg.rate_hz, max_range_m=cfg.max_range_m,
+        min_range_m=cfg.min_range_m, range_noise_m=cfg.range_noise_m, beam_range_bias_m=cfg.beam_range_bias_m,
+        vertical_bias_deg=cfg.vertical_bias_deg, vertical_bias_spread_deg=cfg.vertical_bias_spread_deg,
         dropout=cfg.dropout,
     )
 
@@ -132,20 +127,9 @@ def build_scenario(
         "sensor": {
             "model": "HDL-64E (simulated)",
             "beams": 64,
-            **{
-                k: getattr(cfg, k)
-                for k in (
-                    "azimuth_steps",
-                    "rate_hz",
-                    "max_range_m",
-                    "min_range_m",
-                    "range_noise_m",
-                    "beam_range_bias_m",
-                    "vertical_bias_deg",
-                    "vertical_bias_spread_deg",
-                    "dropout",
-                )
-            },
+            **{k: getattr(cfg, k) for k in (
+                "azimuth_steps", "rate_hz", "max_range_m", "min_range_m", "range_noise_m",
+                "beam_range_bias_m", "vertical_bias_deg", "vertical_bias_spread_deg", "dropout")},
             "deskewed": False,
         },
     }
@@ -191,14 +175,10 @@ def simulate(
                     progress(done, n)
 
     total = class_points.sum()
-    info["points_per_scan"] = {
-        "mean": int(points_per_scan.mean()),
-        "min": int(points_per_scan.min()),
-        "max": int(points_per_scan.max()),
-    }
-    info["label_fractions"] = {
-        str(c): round(float(class_points[c] / total), 4) for c in np.flatnonzero(class_points)
-    }
+    info["points_per_scan"] = {"mean": int(points_per_scan.mean()), "min": int(points_per_scan.min()),
+                               "max": int(points_per_scan.max())}
+    info["label_fractions"] = {str(c): round(float(class_points[c] / total), 4)
+                               for c in np.flatnonzero(class_points)}
     poses = traj.scan_poses()
     poses = np.linalg.inv(poses[0])[None] @ poses  # KITTI: the first pose is the identity
     times = traj.scan_times - traj.scan_times[0]
@@ -206,9 +186,7 @@ def simulate(
     if cfg.plot:
         from regrace_slam.simulation.plots import save_top_down
 
-        title = (
-            f"{info.get('preset') or info.get('trajectory_file')}, seed {cfg.seed}: "
-            f"{info['route_length_m']:.0f} m, {info['revisits']} revisits"
-        )
+        title = f"{info.get('preset') or info.get('trajectory_file')}, seed {cfg.seed}: " \
+                f"{info['route_length_m']:.0f} m, {info['revisits']} revisits"
         save_top_down(world, traj.scan_poses(), writer.plot_path, title, info["segments"])
     return SimulatedSequence(root=writer.root, n_scans=n, info=info)

@@ -167,15 +167,9 @@ def build_layout(
     near_h, _ = nearest_sample(height_cell, hshape)
     height = ndimage.gaussian_filter(pts[near_h, 2].astype(np.float64), sigma=4.0 / height_cell)
     return GroundLayout(
-        origin=origin,
-        cell=cell,
-        label=label,
-        reflectivity=np.clip(refl, 0.02, 1.0),
-        road_index=road_index,
-        offset=offset,
-        height_origin=origin + 0.5 * height_cell,
-        height_cell=height_cell,
-        height=height.astype(np.float32),
+        origin=origin, cell=cell, label=label, reflectivity=np.clip(refl, 0.02, 1.0),
+        road_index=road_index, offset=offset, height_origin=origin + 0.5 * height_cell,
+        height_cell=height_cell, height=height.astype(np.float32),
     )
 
 

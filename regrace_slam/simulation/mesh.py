@@ -16,20 +16,8 @@ _BOX_VERTS = np.array(
     [[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (0.0, 1.0)], dtype=np.float64
 )
 _BOX_FACES = np.array(
-    [
-        [0, 1, 3],
-        [0, 3, 2],
-        [4, 6, 7],
-        [4, 7, 5],
-        [0, 4, 5],
-        [0, 5, 1],
-        [2, 3, 7],
-        [2, 7, 6],
-        [0, 2, 6],
-        [0, 6, 4],
-        [1, 5, 7],
-        [1, 7, 3],
-    ],
+    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]],
     dtype=np.int64,
 )
 
@@ -37,45 +25,14 @@ _BOX_FACES = np.array(
 def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
     t = (1.0 + 5**0.5) / 2.0
     v = np.array(
-        [
-            [-1, t, 0],
-            [1, t, 0],
-            [-1, -t, 0],
-            [1, -t, 0],
-            [0, -1, t],
-            [0, 1, t],
-            [0, -1, -t],
-            [0, 1, -t],
-            [t, 0, -1],
-            [t, 0, 1],
-            [-t, 0, -1],
-            [-t, 0, 1],
-        ],
+        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+         [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]],
         dtype=np.float64,
     )
     f = np.array(
-        [
-            [0, 11, 5],
-            [0, 5, 1],
-            [0, 1, 7],
-            [0, 7, 10],
-            [0, 10, 11],
-            [1, 5, 9],
-            [5, 11, 4],
-            [11, 10, 2],
-            [10, 7, 6],
-            [7, 1, 8],
-            [3, 9, 4],
-            [3, 4, 2],
-            [3, 2, 6],
-            [3, 6, 8],
-            [3, 8, 9],
-            [4, 9, 5],
-            [2, 4, 11],
-            [6, 2, 10],
-            [8, 6, 7],
-            [9, 8, 1],
-        ],
+        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]],
         dtype=np.int64,
     )
     return v / np.linalg.norm(v, axis=1, keepdims=True), f
@@ -88,15 +45,15 @@ def _prism_template(sides: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit-radius vertical prism from z=0 to z=1, with caps."""
     ang = 2 * np.pi * np.arange(sides) / sides
     ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    v = np.concatenate([np.c_[ring, np.zeros(sides)], np.c_[ring, np.ones(sides)], [[0, 0, 0], [0, 0, 1]]])
+    v = np.concatenate(
+        [np.c_[ring, np.zeros(sides)], np.c_[ring, np.ones(sides)], [[0, 0, 0], [0, 0, 1]]]
+    )
     i = np.arange(sides)
     j = (i + 1) % sides
     side = np.concatenate([np.stack([i, j, j + sides], 1), np.stack([i, j + sides, i + sides], 1)])
     caps = np.concatenate(
-        [
-            np.stack([i, j, np.full(sides, 2 * sides)], 1),
-            np.stack([i + sides, j + sides, np.full(sides, 2 * sides + 1)], 1),
-        ]
+        [np.stack([i, j, np.full(sides, 2 * sides)], 1), np.stack([i + sides, j + sides,
+                                                                  np.full(sides, 2 * sides + 1)], 1)]
     )
     return v, np.concatenate([side, caps])
 

@@ -40,13 +40,8 @@ def top_down_image(world: World, resolution: float) -> tuple[np.ndarray, tuple[f
     return rgb, (x0, x1, y0, y1)
 
 
-def save_top_down(
-    world: World,
-    scan_poses: np.ndarray,
-    path: str | Path,
-    title: str = "",
-    revisits: list[dict] | None = None,
-) -> None:
+def save_top_down(world: World, scan_poses: np.ndarray, path: str | Path, title: str = "",
+                  revisits: list[dict] | None = None) -> None:
     """Write a PNG of the world from above with the route (start, end, revisited stretches)."""
     import matplotlib
 
@@ -74,12 +69,8 @@ def save_top_down(
     step = max(len(xy) // 12, 1)
     for i in range(0, len(xy) - step, step):
         d = xy[i + 1] - xy[i]
-        ax.annotate(
-            "",
-            xy=xy[i] + 3 * d / max(np.linalg.norm(d), 1e-6),
-            xytext=xy[i],
-            arrowprops=dict(arrowstyle="->", color="black", lw=1.2),
-        )
+        ax.annotate("", xy=xy[i] + 3 * d / max(np.linalg.norm(d), 1e-6), xytext=xy[i],
+                    arrowprops=dict(arrowstyle="->", color="black", lw=1.2))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title)

@@ -38,60 +38,22 @@ def _loop(i0, j0, i1, j1):
 
 PRESETS: dict[str, Preset] = {
     # One block around and past the start again: a same-direction revisit in ~20 s.
-    "tiny": Preset(
-        "tiny",
-        (2, 2),
-        (40.0, 44.0),
-        tuple(_loop(0, 0, 1, 1) + [(1, 0)]),
-        10.0,
-        10.0,
-        block_y_m=(27.0, 30.0),
-        tail_m=32.0,
-    ),
+    "tiny": Preset("tiny", (2, 2), (40.0, 44.0), tuple(_loop(0, 0, 1, 1) + [(1, 0)]), 10.0, 10.0,
+                   block_y_m=(27.0, 30.0), tail_m=32.0),
     # A loop, the first streets again (same direction), then a detour back along them (opposite).
     "town": Preset(
-        "town",
-        (4, 3),
-        (60.0, 84.0),
+        "town", (4, 3), (60.0, 84.0),
         tuple(_loop(0, 0, 3, 2) + [(1, 0), (2, 0), (2, 1), (3, 1), (3, 0), (2, 0), (1, 0)]),
         12.0,
     ),
     # About KITTI 00's 3.7 km, with revisits of both kinds.
     "kitti-like": Preset(
-        "kitti-like",
-        (6, 4),
-        (68.0, 104.0),
+        "kitti-like", (6, 4), (68.0, 104.0),
         tuple(
             _loop(0, 0, 5, 3)
-            + [
-                (1, 0),
-                (2, 0),
-                (2, 1),
-                (2, 2),
-                (3, 2),
-                (4, 2),
-                (4, 1),
-                (4, 0),
-                (5, 0),
-                (5, 1),
-                (5, 2),
-                (5, 3),
-                (4, 3),
-                (3, 3),
-                (3, 2),
-                (3, 1),
-                (3, 0),
-                (2, 0),
-                (1, 0),
-                (0, 0),
-                (0, 1),
-                (1, 1),
-                (2, 1),
-                (2, 2),
-                (2, 3),
-                (1, 3),
-                (0, 3),
-            ]
+            + [(1, 0), (2, 0), (2, 1), (2, 2), (3, 2), (4, 2), (4, 1), (4, 0), (5, 0), (5, 1), (5, 2), (5, 3),
+               (4, 3), (3, 3), (3, 2), (3, 1), (3, 0), (2, 0), (1, 0), (0, 0), (0, 1), (1, 1), (2, 1), (2, 2),
+               (2, 3), (1, 3), (0, 3)]
         ),
         9.0,
     ),
@@ -156,11 +118,8 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
                 main = (i % 2 == 0 and dj == 1) or (j % 2 == 0 and di == 1)
                 hw = rng.uniform(3.4, 4.6) if main else rng.uniform(2.8, 3.5)
                 road = Road(
-                    points=np.c_[xy, height(xy)],
-                    half_width=hw,
-                    sidewalk=rng.uniform(1.6, 3.0),
-                    parking=bool(rng.random() < 0.45),
-                    trees=bool(rng.random() < 0.75),
+                    points=np.c_[xy, height(xy)], half_width=hw, sidewalk=rng.uniform(1.6, 3.0),
+                    parking=bool(rng.random() < 0.45), trees=bool(rng.random() < 0.75),
                 )
                 edges[((i, j), (i + di, j + dj))] = (xy, road)
 
@@ -207,13 +166,8 @@ def _cut_right_turns(pieces: list[np.ndarray], lanes: list[float]) -> None:
         pieces[k + 1] = b[sb >= cut]
 
 
-def time_lane_path(
-    lane_path: np.ndarray,
-    layout: GroundLayout,
-    cruise: float,
-    rng: np.random.Generator,
-    rate_hz: float = 10.0,
-) -> Trajectory:
+def time_lane_path(lane_path: np.ndarray, layout: GroundLayout, cruise: float, rng: np.random.Generator,
+                   rate_hz: float = 10.0) -> Trajectory:
     """Drive the lane path: rounded corners, a speed profile limited by curvature and acceleration,
     pitch and roll from the ground slope and from braking / cornering, a slight lateral wander."""
     ds = 0.5
@@ -244,11 +198,8 @@ def time_lane_path(
     roll_slope = np.arctan((layout.height_at(pts + 0.8 * left) - layout.height_at(pts - 0.8 * left)) / 1.6)
     wobble = rng.uniform(0, 2 * np.pi, 4)
     pitch = pitch_slope - 0.0035 * accel + np.deg2rad(0.08) * np.sin(2 * np.pi * 1.3 * t + wobble[0])
-    roll = (
-        roll_slope
-        + 0.004 * v**2 * np.gradient(yaw, ds)
-        + np.deg2rad(0.06) * np.sin(2 * np.pi * 0.9 * t + wobble[1])
-    )
+    roll = roll_slope + 0.004 * v**2 * np.gradient(yaw, ds) + np.deg2rad(0.06) * np.sin(
+        2 * np.pi * 0.9 * t + wobble[1])
     rot = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], 1)).as_matrix()
     poses = np.zeros((len(t), 4, 4))
     poses[:, :3, :3] = rot
@@ -277,13 +228,8 @@ def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -
 
     def street(xy3: np.ndarray) -> Road:
         hw = rng.uniform(3.6, 4.6)
-        return Road(
-            points=xy3,
-            half_width=hw,
-            sidewalk=rng.uniform(1.6, 3.0),
-            parking=bool(rng.random() < 0.45),
-            trees=bool(rng.random() < 0.75),
-        )
+        return Road(points=xy3, half_width=hw, sidewalk=rng.uniform(1.6, 3.0),
+                    parking=bool(rng.random() < 0.45), trees=bool(rng.random() < 0.75))
 
     edges = np.flatnonzero(np.diff(np.r_[0, fresh.astype(np.int8), 0]))
     for a, b in zip(edges[::2], edges[1::2], strict=True):

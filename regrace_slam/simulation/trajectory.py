@@ -51,13 +51,8 @@ def with_end_extrapolation(times: np.ndarray, poses: np.ndarray) -> tuple[np.nda
     return t, np.concatenate([first[None], poses, last[None]])
 
 
-def revisit_statistics(
-    poses: np.ndarray,
-    times: np.ndarray,
-    radius: float = 5.0,
-    min_travel: float = 60.0,
-    min_gap_s: float = 30.0,
-) -> dict:
+def revisit_statistics(poses: np.ndarray, times: np.ndarray, radius: float = 5.0,
+                       min_travel: float = 60.0, min_gap_s: float = 30.0) -> dict:
     """Revisits: runs of scans within ``radius`` of a scan passed at least ``min_travel`` metres earlier,
     classified as same- or opposite-direction by the heading of the closest earlier scan."""
     xy = poses[:, :2, 3]
@@ -95,12 +90,8 @@ def revisit_statistics(
         "revisit_scans": int(revisit.sum()),
         "revisit_scans_30s": int(long_gap.sum()),
         "segments": [
-            {
-                "first_scan": int(a),
-                "last_scan": int(b),
-                "length_m": round(float(travel[b] - travel[a]), 1),
-                "direction": "opposite" if o else "same",
-            }
+            {"first_scan": int(a), "last_scan": int(b), "length_m": round(float(travel[b] - travel[a]), 1),
+             "direction": "opposite" if o else "same"}
             for a, b, o in runs
         ],
     }

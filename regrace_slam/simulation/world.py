@@ -25,16 +25,7 @@ from regrace_slam.simulation.layout import (
 from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT, Mesh, MeshBuilder
 
 CAR, TRUCK, BUILDING, FENCE, VEGETATION, TRUNK, POLE, SIGN, PERSON, MOVING_CAR = (
-    10,
-    18,
-    50,
-    51,
-    70,
-    71,
-    80,
-    81,
-    30,
-    252,
+    10, 18, 50, 51, 70, 71, 80, 81, 30, 252,
 )
 
 
@@ -86,14 +77,8 @@ def add_car_bodies(b: MeshBuilder, base, yaw, size, semantic, instance, refl) ->
     left = np.stack([-s, c, np.zeros_like(c)], 1)
     b.add_boxes(base + [0, 0, 0.3], np.stack([length, width, body], 1), yaw, semantic, instance, refl)
     cab_base = base - 0.08 * length[:, None] * fwd + (0.3 + body)[:, None] * [0, 0, 1]
-    b.add_boxes(
-        cab_base,
-        np.stack([0.55 * length, width - 0.15, 0.58 + 0 * length], 1),
-        yaw,
-        semantic,
-        instance,
-        0.6 * np.asarray(refl, dtype=np.float64) + 0.02,
-    )
+    b.add_boxes(cab_base, np.stack([0.55 * length, width - 0.15, 0.58 + 0 * length], 1), yaw, semantic,
+                instance, 0.6 * np.asarray(refl, dtype=np.float64) + 0.02)
     for fa in (-0.32, 0.32):
         for la in (-1, 1):
             wb = base + fa * length[:, None] * fwd + la * (width / 2 - 0.12)[:, None] * left
@@ -142,9 +127,8 @@ class _Placer:
         self.occupied[self._occ_index(xy)] = True
 
     def box(self, centre_xy, z, size, yaw, semantic, instance, refl) -> None:
-        self.boxes.append(
-            (centre_xy[0], centre_xy[1], z, size[0], size[1], size[2], yaw, semantic, instance, refl)
-        )
+        self.boxes.append((centre_xy[0], centre_xy[1], z, size[0], size[1], size[2], yaw, semantic,
+                           instance, refl))
 
     def flush_boxes(self) -> None:
         if not self.boxes:
@@ -154,9 +138,8 @@ class _Placer:
         self.boxes = []
 
     # --- buildings ---------------------------------------------------------------------------
-    def building(
-        self, front: np.ndarray, u: np.ndarray, n: np.ndarray, width: float, depth: float, height: float
-    ) -> bool:
+    def building(self, front: np.ndarray, u: np.ndarray, n: np.ndarray, width: float, depth: float,
+                 height: float) -> bool:
         """A building whose street face is centred on ``front``; ``u`` along the street, ``n`` inward."""
         rng = self.rng
         jitter = rng.normal(0.0, np.deg2rad(2.5))
@@ -191,14 +174,8 @@ class _Placer:
             add(0.0, depth / 2, z0, width, depth, height + 0.3)
         if height > 12 and rng.random() < 0.35:  # a set-back upper block
             inset = rng.uniform(1.5, 3.5)
-            add(
-                rng.uniform(-1, 1),
-                depth / 2 + inset / 2,
-                zg + height,
-                width - rng.uniform(0, 4),
-                depth - inset,
-                rng.uniform(3, 8),
-            )
+            add(rng.uniform(-1, 1), depth / 2 + inset / 2, zg + height, width - rng.uniform(0, 4),
+                depth - inset, rng.uniform(3, 8))
         if rng.random() < 0.4:  # a wing behind, where the plot has room for it
             ww = rng.uniform(0.3, 0.6) * width
             ac = rng.choice([-1.0, 1.0]) * (width / 2 - ww / 2)
@@ -225,14 +202,8 @@ class _Placer:
                     add(ac, -1.07, zg + 3.0 * f + 0.15, bw, 0.06, 1.0, 0.5 * refl)
         if rng.random() < 0.3:  # bay windows
             for _ in range(rng.integers(1, 4)):
-                add(
-                    rng.uniform(-width / 2 + 1.5, width / 2 - 1.5),
-                    -0.4,
-                    zg + 3.0,
-                    rng.uniform(2, 3.5),
-                    0.8,
-                    rng.uniform(3, 6),
-                )
+                add(rng.uniform(-width / 2 + 1.5, width / 2 - 1.5), -0.4, zg + 3.0, rng.uniform(2, 3.5), 0.8,
+                    rng.uniform(3, 6))
         return True
 
     # --- street furniture --------------------------------------------------------------------
@@ -249,15 +220,8 @@ class _Placer:
         crown_r = rng.uniform(1.6, 3.6, n)
         crown_z = crown_r * rng.uniform(0.9, 1.5, n)
         centre = base + np.stack([np.zeros(n), np.zeros(n), trunk_h + 0.8 * crown_z], 1)
-        self.b.add_prisms(
-            base - [0, 0, 0.2],
-            trunk_r,
-            trunk_h + 0.6 * crown_z + 0.2,
-            TRUNK,
-            inst,
-            rng.uniform(0.25, 0.4, n),
-            sides=7,
-        )
+        self.b.add_prisms(base - [0, 0, 0.2], trunk_r, trunk_h + 0.6 * crown_z + 0.2, TRUNK, inst,
+                          rng.uniform(0.25, 0.4, n), sides=7)
         d = rng.standard_normal((n, clumps, 3))
         d /= np.linalg.norm(d, axis=2, keepdims=True)
         r = rng.random((n, clumps, 1)) ** (1 / 3)
@@ -265,14 +229,8 @@ class _Placer:
         size = rng.uniform(0.4, 0.85, (n, clumps)) * (crown_r[:, None] / 2.5)
         floor = (base[:, 2] + clearance)[:, None] + 1.15 * size
         pos[..., 2] = np.maximum(pos[..., 2], floor)
-        self.b.add_blobs(
-            pos.reshape(-1, 3),
-            np.repeat(size.reshape(-1, 1), 3, axis=1),
-            VEGETATION,
-            np.repeat(inst, clumps),
-            np.repeat(rng.uniform(0.35, 0.6, n), clumps),
-            rng,
-        )
+        self.b.add_blobs(pos.reshape(-1, 3), np.repeat(size.reshape(-1, 1), 3, axis=1), VEGETATION,
+                         np.repeat(inst, clumps), np.repeat(rng.uniform(0.35, 0.6, n), clumps), rng)
 
     def hedge(self, a: np.ndarray, b: np.ndarray, z: float) -> None:
         length = float(np.linalg.norm(b - a))
@@ -286,9 +244,8 @@ class _Placer:
         hgt = self.rng.uniform(0.9, 2.2)
         centre = np.c_[pts + self.rng.normal(0, 0.15, pts.shape), np.full(k, z + hgt * 0.6)]
         radii = np.c_[self.rng.uniform(0.5, 0.8, (k, 2)), np.full(k, hgt * 0.6)]
-        self.b.add_blobs(
-            centre, radii, VEGETATION, self.new_instance("hedge"), self.rng.uniform(0.35, 0.55), self.rng
-        )
+        self.b.add_blobs(centre, radii, VEGETATION, self.new_instance("hedge"), self.rng.uniform(0.35, 0.55),
+                         self.rng)
 
     def bushes(self, xy: np.ndarray) -> None:
         """Free-standing shrubs (several blobs each) on the plots, e.g. in front gardens."""
@@ -298,15 +255,12 @@ class _Placer:
         k = 4
         hgt = self.rng.uniform(0.8, 2.2, len(xy))
         z = self.layout.surface_at(xy)
-        centre = (
-            np.repeat(np.c_[xy, z], k, axis=0)
-            + np.c_[self.rng.normal(0, 0.5, (len(xy) * k, 2)), np.repeat(hgt * 0.5, k)]
-        )
+        centre = np.repeat(np.c_[xy, z], k, axis=0) + np.c_[
+            self.rng.normal(0, 0.5, (len(xy) * k, 2)), np.repeat(hgt * 0.5, k)]
         radii = np.c_[self.rng.uniform(0.5, 1.1, (len(xy) * k, 2)), np.repeat(hgt * 0.55, k)]
         inst = np.repeat([self.new_instance("bush") for _ in range(len(xy))], k)
-        self.b.add_blobs(
-            centre, radii, VEGETATION, inst, np.repeat(self.rng.uniform(0.35, 0.6, len(xy)), k), self.rng
-        )
+        self.b.add_blobs(centre, radii, VEGETATION, inst, np.repeat(self.rng.uniform(0.35, 0.6, len(xy)), k),
+                         self.rng)
 
     def fence(self, a: np.ndarray, b: np.ndarray, z: float) -> None:
         """Posts and rails (open) or boards (solid) from ``a`` to ``b``."""
@@ -359,15 +313,8 @@ class _Placer:
 
     def person(self, base: np.ndarray) -> None:
         inst = self.new_instance("person")
-        self.b.add_prisms(
-            base[None],
-            self.rng.uniform(0.18, 0.26),
-            self.rng.uniform(1.6, 1.9),
-            PERSON,
-            inst,
-            self.rng.uniform(0.2, 0.5),
-            sides=8,
-        )
+        self.b.add_prisms(base[None], self.rng.uniform(0.18, 0.26), self.rng.uniform(1.6, 1.9), PERSON, inst,
+                          self.rng.uniform(0.2, 0.5), sides=8)
 
     def parked(self, base: np.ndarray, yaw: float, truck: bool) -> None:
         rng = self.rng
@@ -378,9 +325,8 @@ class _Placer:
             hgt = rng.uniform(2.4, 3.3)
             refl = rng.uniform(0.2, 0.6)
             self.box(base[:2] - fwd * 1.1, base[2] + 0.5, (length - 2.2, 2.45, hgt), yaw, TRUCK, inst, refl)
-            self.box(
-                base[:2] + fwd * (length / 2 - 1.0), base[2] + 0.5, (2.0, 2.35, 2.2), yaw, TRUCK, inst, refl
-            )
+            self.box(base[:2] + fwd * (length / 2 - 1.0), base[2] + 0.5, (2.0, 2.35, 2.2), yaw, TRUCK, inst,
+                     refl)
             for fa in (-0.38, 0.0, 0.38):
                 self.box(base[:2] + fwd * fa * length, base[2], (0.9, 2.3, 0.9), yaw, TRUCK, inst, 0.08)
         else:
@@ -459,11 +405,8 @@ def build_world(
                         else:
                             p.hedge(a, b, z)
                         k = int(rng.integers(1, 5))
-                        p.bushes(
-                            front
-                            + rng.uniform(-width / 2, width / 2, (k, 1)) * tan
-                            + rng.uniform(1.0, 6.0, (k, 1)) * inward
-                        )
+                        p.bushes(front + rng.uniform(-width / 2, width / 2, (k, 1)) * tan
+                                 + rng.uniform(1.0, 6.0, (k, 1)) * inward)
                 elif gap > 2.0 and rng.random() < 0.6:
                     a = xy + tan * (width / 2 + 0.3) + inward * (front_off + 0.4)
                     b = a + tan * (gap - 0.6)

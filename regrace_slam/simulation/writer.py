@@ -75,3 +75,4 @@ class SequenceWriter:
             for f in folder.glob(f"*{ext}"):
                 if f.stem.isdigit() and int(f.stem) >= n_scans:
                     f.unlink()
+

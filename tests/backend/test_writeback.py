@@ -89,11 +89,7 @@ def test_bad_anchors_are_rejected():
 def test_write_back_sets_submap_poses():
     submaps = [
         Submap(
-            id=i,
-            scan_ids=np.arange(3) + i,
-            anchor_scan=i + 1,
-            pose=np.eye(4),
-            timestamp=0.0,
+            id=i, scan_ids=np.arange(3) + i, anchor_scan=i + 1, pose=np.eye(4), timestamp=0.0,
             points=np.zeros((0, 3), np.float32),
             labels=np.zeros(0, np.uint16),
         )

@@ -27,35 +27,19 @@ def setup(tmp_path_factory, kitti_dir):
     save_weights(weights, RegraceNet(small), scale=10.0)
     config = root / "config.yaml"
     # A few seconds of data: a 1 s time exclusion so that later scans have candidates.
-    config.write_text(
-        yaml.safe_dump(
-            {
-                "objects": {"points_per_object": 64, "labelfree_min_voxels": 200},
-                "loops": {"time_exclusion_s": 1.0},
-                "submaps": {"window_m": 2.0},
-            }
-        )
-    )
+    config.write_text(yaml.safe_dump({
+        "objects": {"points_per_object": 64, "labelfree_min_voxels": 200},
+        "loops": {"time_exclusion_s": 1.0},
+        "submaps": {"window_m": 2.0},
+    }))
     return seq, weights, config, root
 
 
 def test_place_recognition_command_writes_json_and_plot(setup):
     seq, weights, config, root = setup
     out = root / "pr"
-    res = CliRunner().invoke(
-        app,
-        [
-            "evaluate",
-            "place-recognition",
-            str(seq),
-            "--weights",
-            str(weights),
-            "--config",
-            str(config),
-            "--out",
-            str(out),
-        ],
-    )
+    res = CliRunner().invoke(app, ["evaluate", "place-recognition", str(seq), "--weights", str(weights),
+                                   "--config", str(config), "--out", str(out)])
     assert res.exit_code == 0, res.output
     data = json.loads((out / "place_recognition.json").read_text())
     assert data["scans"] == len(FRAMES) and 0 < data["queries"] < data["submaps"] <= len(FRAMES)
@@ -66,13 +50,8 @@ def test_place_recognition_command_writes_json_and_plot(setup):
             assert 0.0 <= m["recall_at_1"] <= m["recall_at_5"] <= 1.0
             assert m["counts"]["queries"] == data["queries"]
     counts = data["consistency"]["3m"]["counts"]
-    assert (
-        sum(
-            counts[k]
-            for k in ("true_positives", "false_positives", "false_negatives", "true_negatives", "not_counted")
-        )
-        == data["queries"]
-    )
+    assert sum(counts[k] for k in ("true_positives", "false_positives", "false_negatives", "true_negatives",
+                                   "not_counted")) == data["queries"]
     assert (out / "precision_recall.png").read_bytes()[:4] == b"\x89PNG"
     assert sorted(p.name for p in out.iterdir()) == ["place_recognition.json", "precision_recall.png"]
 
@@ -80,22 +59,8 @@ def test_place_recognition_command_writes_json_and_plot(setup):
 def test_registration_command_writes_json_and_plot(setup):
     seq, weights, config, root = setup
     out = root / "reg"
-    res = CliRunner().invoke(
-        app,
-        [
-            "evaluate",
-            "registration",
-            str(seq),
-            "--weights",
-            str(weights),
-            "--config",
-            str(config),
-            "--out",
-            str(out),
-            "--min-gap",
-            "0",
-        ],
-    )
+    res = CliRunner().invoke(app, ["evaluate", "registration", str(seq), "--weights", str(weights),
+                                   "--config", str(config), "--out", str(out), "--min-gap", "0"])
     assert res.exit_code == 0, res.output
     data = json.loads((out / "registration.json").read_text())
     assert data["pairs"] > 0 and 0.0 <= data["success_rate"] <= 1.0
@@ -109,9 +74,7 @@ def test_missing_ground_truth_is_one_clear_error(tmp_path, setup):
     _, weights, _, _ = setup
     seq = tmp_path / "seq"
     (seq / "velodyne").mkdir(parents=True)
-    res = CliRunner().invoke(
-        app,
-        ["evaluate", "place-recognition", str(seq), "--weights", str(weights), "--out", str(tmp_path / "o")],
-    )
+    res = CliRunner().invoke(app, ["evaluate", "place-recognition", str(seq), "--weights", str(weights),
+                                   "--out", str(tmp_path / "o")])
     assert res.exit_code != 0
     assert not (tmp_path / "o").exists()

@@ -89,22 +89,8 @@ def test_world_json_describes_the_run(small_sequence):
 def test_cli_writes_sequence_and_picture(tmp_path):
     from apps.cli import app
 
-    res = CliRunner().invoke(
-        app,
-        [
-            "simulate",
-            "--out",
-            str(tmp_path),
-            "--route",
-            "tiny",
-            "--seed",
-            "1",
-            "--scans",
-            "2",
-            "--sequence",
-            "07",
-        ],
-    )
+    res = CliRunner().invoke(app, ["simulate", "--out", str(tmp_path), "--route", "tiny", "--seed", "1",
+                                   "--scans", "2", "--sequence", "07"])
     assert res.exit_code == 0, res.output
     root = tmp_path / "sequences" / "07"
     assert len(list((root / "velodyne").glob("*.bin"))) == 2
@@ -121,21 +107,15 @@ def test_bad_route_and_bad_trajectory_are_input_errors(tmp_path):
         simulate(tmp_path, SimulationConfig(plot=False), trajectory_file=bad)
 
 
-@pytest.mark.skipif(
-    not (SHARED_DATA / "kitti" / "poses" / "00.txt").is_file(),
-    reason="KITTI poses not available (../shared/data/kitti/poses/00.txt)",
-)
+@pytest.mark.skipif(not (SHARED_DATA / "kitti" / "poses" / "00.txt").is_file(),
+                    reason="KITTI poses not available (../shared/data/kitti/poses/00.txt)")
 def test_city_built_around_a_kitti_trajectory_keeps_its_ground_truth(tmp_path):
     poses_file = SHARED_DATA / "kitti" / "poses" / "00.txt"
     result = simulate(tmp_path, SimulationConfig(seed=0, plot=False), trajectory_file=poses_file, max_scans=4)
     seq = KittiSequence(result.root)
     # Written with the sequence's own calibration, the ground truth is the input trajectory itself.
-    np.testing.assert_allclose(
-        read_calib(result.root / "calib.txt"),
-        read_calib(SHARED_DATA / "kitti" / "calib" / "00.txt"),
-        atol=1e-9,
-    )
-    np.testing.assert_allclose(
-        read_kitti_poses(result.root / "poses.txt"), read_kitti_poses(poses_file)[:4], atol=1e-7
-    )
+    np.testing.assert_allclose(read_calib(result.root / "calib.txt"),
+                               read_calib(SHARED_DATA / "kitti" / "calib" / "00.txt"), atol=1e-9)
+    np.testing.assert_allclose(read_kitti_poses(result.root / "poses.txt"),
+                               read_kitti_poses(poses_file)[:4], atol=1e-7)
     assert len(seq) == 4 and seq.frame(3).points.shape[0] > 100_000

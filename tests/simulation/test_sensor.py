@@ -84,10 +84,7 @@ def test_consecutive_scans_register_to_the_ground_truth_motion(tiny_simulator):
         init = np.eye(4)
         init[:3, 3] = gt[:3, 3] + np.array([0.3, -0.2, 0.05])  # a rough constant-velocity guess
         est = o3d.pipelines.registration.registration_icp(
-            clouds[1],
-            clouds[0],
-            1.0,
-            init,
+            clouds[1], clouds[0], 1.0, init,
             o3d.pipelines.registration.TransformationEstimationPointToPlane(),
             o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=60),
         ).transformation
