@@ -233,7 +233,7 @@ def drift(
             on_levels=lambda k: progress.advance(level_task, k),
         )
         progress.update(run_task, completed=n)
-    console.print((out / "drift.md").read_text())
+    console.print((out / "drift.md").read_text(), soft_wrap=True, markup=False)
     console.print(f"wrote {out / 'drift.json'}, {out / 'drift.md'} and {out / 'drift.png'}")
     return report
 

@@ -87,7 +87,7 @@ def plot_drift_sweep(path: str | Path, levels: list[dict], title: str = "") -> N
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     ax.set_title(title)
-    ax2.bar(x, [0.0 if k is None else k for k in kept], width=0.06 * max(x.max(), 1.0), color="tab:green")
+    ax2.plot(x, [np.nan if k is None else k for k in kept], "o-", color="tab:green")
     ax2.axhline(0.9, color="0.4", ls="--", lw=0.8)
     ax2.set_ylim(0, 1.05)
     ax2.set_ylabel("true loops kept")
