@@ -234,6 +234,8 @@ def drift(
         )
         progress.update(run_task, completed=n)
     console.print((out / "drift.md").read_text(), soft_wrap=True, markup=False)
+    if report["false_loops_note"]:
+        console.print(f"[yellow]warning:[/] {report['false_loops_note']}")
     console.print(f"wrote {out / 'drift.json'}, {out / 'drift.md'} and {out / 'drift.png'}")
     return report
 

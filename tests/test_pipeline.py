@@ -304,11 +304,10 @@ def test_drift_sweep_on_tiny(run_dir, tiny, weights, tmp_path):
     assert ates[0] < ates[1] < ates[2]
     # The submaps are the run's: the same loops are found at every level.
     assert len({lv["loops"]["found"] for lv in levels}) == 1
-    assert report["false_loops"] and all(
-        lv["loops"]["injected"] == len(report["false_loops"]) for lv in levels
-    )
     for lv in levels:
         assert lv["loops"]["false_kept"] == 0
+    # tiny lasts less than the loop time exclusion: no wrong loop can be placed, and it says so.
+    assert report["false_loops"] == [] and "no wrong loop could be added" in res.stdout
     assert (out / "drift.md").read_text().count("\n| ") == 4  # header row and three levels
     assert (out / "drift.png").stat().st_size > 0
 

@@ -289,6 +289,10 @@ def run_drift_sweep(
         "false_loops": [
             {"query": f.query, "candidate": f.candidate, "registered": f.registered} for f in false_loops
         ],
+        "false_loops_note": None
+        if false_loops or false_loops_pct == 0
+        else f"no pair of submaps is at least {FALSE_LOOP_MIN_M:g} m and the loop time exclusion "
+        f"({result.config.loops.time_exclusion_s:g} s) apart: no wrong loop could be added",
         "levels": [r.summary() for r in results],
     }
     out_dir.mkdir(parents=True, exist_ok=True)
