@@ -50,18 +50,13 @@ def _prepare(
 ):
     """Configuration (the ``cpu`` preset under the file's values, as ``run`` uses), and the sequence's
     submaps with objects and descriptors."""
-    from apps.run import preset_config
-    from regrace_slam.config import load_config
+    from apps.run import configured
     from regrace_slam.evaluation.loop_closure import build_evaluation_submaps
     from regrace_slam.io.kitti import KittiSequence
     from regrace_slam.model.describe import Describer
     from regrace_slam.model.weights import load_model
 
-    cfg = load_config(config_file, base=preset_config(preset))
-    if weights is not None:
-        if not weights.is_file():
-            raise InputError(weights, "weights file not found")
-        cfg.model.weights = str(weights)
+    cfg = configured(config_file, weights, preset)
     if not (sequence_dir / "velodyne").is_dir():
         raise InputError(sequence_dir, "not a KITTI sequence folder (no velodyne/ inside)")
     sequence = KittiSequence(sequence_dir, **cfg.input.reader_options())
@@ -205,16 +200,11 @@ def drift(
     resume: bool,
     max_scans: int | None,
 ) -> dict:
-    from apps.run import preset_config
-    from regrace_slam.config import load_config
+    from apps.run import configured
     from regrace_slam.evaluation.drift_sweep import run_drift_sweep
     from regrace_slam.io.folder import open_sequence
 
-    cfg = load_config(config_file, base=preset_config("cpu"))
-    if weights is not None:
-        if not weights.is_file():
-            raise InputError(weights, "weights file not found")
-        cfg.model.weights = str(weights)
+    cfg = configured(config_file, weights)
     sequence = open_sequence(sequence_dir, **cfg.input.reader_options())
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
     with _progress() as progress:

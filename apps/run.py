@@ -75,6 +75,18 @@ def preset_config(preset: str):
     raise InputError(None, f"--preset must be cpu or reference, not {preset!r}")
 
 
+def configured(config_file: Path | None, weights: Path | None, preset: str = "cpu"):
+    """The configuration a command runs with: the preset, the file's values over it, the weights."""
+    from regrace_slam.config import load_config
+
+    cfg = load_config(config_file, base=preset_config(preset))
+    if weights is not None:
+        if not weights.is_file():
+            raise InputError(weights, "weights file not found")
+        cfg.model.weights = str(weights)
+    return cfg
+
+
 def run_slam(
     sequence_dir: Path,
     out: Path,
@@ -87,18 +99,13 @@ def run_slam(
     preset: str = "cpu",
     odometry: tuple[Path, str, str] | None = None,
 ) -> dict:
-    from regrace_slam.config import load_config
     from regrace_slam.io.folder import open_sequence
     from regrace_slam.outputs import write_outputs
     from regrace_slam.pipeline import SlamPipeline
 
-    cfg = load_config(config_file, base=preset_config(preset))
+    cfg = configured(config_file, weights, preset)
     if labels is not None:
         cfg.input.labels = labels
-    if weights is not None:
-        if not weights.is_file():
-            raise InputError(weights, "weights file not found")
-        cfg.model.weights = str(weights)
     sequence = open_sequence(sequence_dir, **cfg.input.reader_options())
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
     odometry_poses = None
