@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
 import warnings
 
@@ -50,16 +51,45 @@ def _show_input_warning(message, category, filename, lineno, file=None, line=Non
         _default_showwarning(message, category, filename, lineno, file, line)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Python would raise KeyboardInterrupt for SIGINT, so that a command
+    unwinds the same way (helpers stopped, no half-written file)."""
+
+
+_received: list[int] = []  # the terminating signals received (typer turns both into exit code 130)
+
+
+def _on_sigterm(signum, frame) -> None:
+    _received.append(signum)
+    raise _Terminated
+
+
+INTERRUPTED = (
+    "interrupted ({signal}): files already written are complete; a SLAM run keeps its cache "
+    "in OUT/cache, and the same command with --resume continues from it"
+)
+
+
+def _interrupted(code: int) -> None:
+    message = INTERRUPTED.format(signal="SIGTERM" if code == 143 else "SIGINT")
+    err_console.print(f"[yellow]{message}[/]", highlight=False, soft_wrap=True)
+    sys.exit(code)
+
+
 def main() -> None:
     warnings.showwarning = _show_input_warning
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        app(standalone_mode=False)
+        # Without standalone mode typer does not exit by itself: it returns the exit code of a
+        # typer.Exit, and turns an interrupt into exit code 130, which must reach the shell.
+        code = app(standalone_mode=False)
     except InputError as err:
         err_console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
         sys.exit(2)
+    except _Terminated:
+        _interrupted(143)
     except KeyboardInterrupt:
-        err_console.print("[yellow]interrupted[/]")
-        sys.exit(130)
+        _interrupted(130)
     except typer.Exit as ex:
         sys.exit(ex.exit_code)
     except typer.Abort:
@@ -70,6 +100,10 @@ def main() -> None:
             err.show()
             sys.exit(err.exit_code)
         raise
+    if isinstance(code, int) and code != 0:
+        if code == 130:
+            _interrupted(143 if _received else 130)
+        sys.exit(code)
 
 
 if __name__ == "__main__":
