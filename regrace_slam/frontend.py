@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing as mp
+import os
 import queue
 import sys
 import threading
@@ -36,7 +37,7 @@ import numpy as np
 
 from regrace_slam.config import Config
 from regrace_slam.io.kitti import Frame
-from regrace_slam.runtime import lower_thread_priority
+from regrace_slam.runtime import exit_with_parent, lower_thread_priority
 from regrace_slam.submaps import PendingSubmap, ScanStore, SweepMotion, WindowTracker, buffer_scan
 
 QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each for fusion): lets odometry run two windows ahead
@@ -73,7 +74,9 @@ def _send_error(out_q, err: BaseException) -> None:
         out_q.put(("error", RuntimeError("".join(traceback.format_exception(err)))))
 
 
-def _reader_main(cfg: Config, sequence, n: int, out_q, fusion_conn, prepare: bool = True) -> None:
+def _reader_main(
+    cfg: Config, sequence, n: int, out_q, fusion_conn, prepare: bool = True, parent: int = 0
+) -> None:
     """Body of the reader process: each scan read and prepared for KISS-ICP (``KissOdometry.prepare``;
     not when every pose is known), then sent to the front-end with its seconds of work; what fusion
     needs goes to the loop stages (through ``fusion_conn``, first, so that it is there whenever the
@@ -82,6 +85,7 @@ def _reader_main(cfg: Config, sequence, n: int, out_q, fusion_conn, prepare: boo
 
     from regrace_slam.odometry import KissOdometry
 
+    exit_with_parent(parent)
     try:
         lower_thread_priority(BACKGROUND_NICE)
         with threadpool_limits(limits=1):
@@ -100,13 +104,16 @@ def _reader_main(cfg: Config, sequence, n: int, out_q, fusion_conn, prepare: boo
         _send_error(out_q, err)
 
 
-def _frontend_main(cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, scans_done) -> None:
+def _frontend_main(
+    cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, scans_done, parent: int = 0
+) -> None:
     """Body of the front-end process: prepared scans come from the reader through ``in_q`` in order,
     every pose and closed window goes through ``out_q`` in order."""
     from threadpoolctl import threadpool_limits
 
     from regrace_slam.odometry import KissOdometry, OdometryCache
 
+    exit_with_parent(parent)
     try:
         with threadpool_limits(limits=1):
             odo_cache = OdometryCache(*cache_spec) if cache_spec is not None else None
@@ -185,13 +192,13 @@ class Frontend:
         self._scans_done = ctx.Value("q", 0)
         self._reader = ctx.Process(
             target=_reader_main,
-            args=(cfg, sequence, n, scans, self._fusion_out, cached_poses.shape[0] < n),
+            args=(cfg, sequence, n, scans, self._fusion_out, cached_poses.shape[0] < n, os.getpid()),
             name="regrace-reader",
             daemon=True,
         )
         odometry = ctx.Process(
             target=_frontend_main,
-            args=(cfg, n, cached_poses, cache_spec, scans, self._queue, self._scans_done),
+            args=(cfg, n, cached_poses, cache_spec, scans, self._queue, self._scans_done, os.getpid()),
             name="regrace-frontend",
             daemon=True,
         )

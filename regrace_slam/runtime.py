@@ -100,3 +100,26 @@ def run_in_thread(fn: Callable[[threading.Event], T], name: str) -> T:
     if "error" in outcome:
         raise outcome["error"]
     return outcome["result"]
+
+
+_PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
+
+
+def exit_with_parent(parent_pid: int) -> None:
+    """Make this helper process end when its parent dies, however it dies (SIGKILL, the OOM killer):
+    on Linux the kernel sends it SIGTERM then (PR_SET_PDEATHSIG); elsewhere, and for a parent that
+    died before the call, a daemon thread watches the parent's pid and ends the process."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, 15, 0, 0, 0)  # SIGTERM
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(143)
+            threading.Event().wait(1.0)
+
+    threading.Thread(target=watch, name="regrace-parent-watch", daemon=True).start()

@@ -334,3 +334,59 @@ def test_map_rebuilds_a_run_made_from_the_python_api(tiny, weights, tmp_path):
     res = _cli("map", str(out), timeout=300)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert (out / "map.ply").stat().st_size > 0
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_helpers_exit_when_the_main_process_is_killed(tiny, weights, tmp_path):
+    """SIGKILL of the main process alone (the OOM killer, ``kill -9 PID``) leaves no helper behind."""
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "apps.cli",
+            "run",
+            str(tiny),
+            "--out",
+            str(tmp_path),
+            "--weights",
+            str(weights),
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.time() + 600
+    helpers: list[int] = []
+    while time.time() < deadline and proc.poll() is None and len(helpers) < 2:
+        helpers = _children(proc.pid)
+        time.sleep(0.2)
+    assert proc.poll() is None and len(helpers) >= 2, "the run ended before its helpers could be seen"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(h) for h in helpers):
+        time.sleep(0.2)
+    left = [h for h in helpers if _alive(h)]
+    for h in left:
+        os.kill(h, signal.SIGKILL)
+    assert not left, f"helpers {left} outlived the main process"
