@@ -118,22 +118,20 @@ def test_same_inputs_give_the_same_trajectory(run_dir, tiny, weights, tmp_path):
     assert np.abs(a - b).max() < 1e-6
 
 
-def test_killed_run_resumes_to_the_same_result(run_dir, tiny, weights, tmp_path):
-    args = [
-        sys.executable,
-        "-m",
-        "apps.cli",
-        "run",
-        str(tiny),
-        "--out",
-        str(tmp_path),
-        "--weights",
-        str(weights),
-        "--no-map",
-    ]
-    proc = subprocess.Popen(
-        args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+def _start_run(tiny: Path, weights: Path, out: Path, *extra: str) -> subprocess.Popen:
+    """``regrace-slam run`` in the background, in a session of its own, output discarded."""
+    args = [sys.executable, "-m", "apps.cli", "run", str(tiny), "--out", str(out), "--weights", str(weights)]
+    return subprocess.Popen(
+        [*args, *extra],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
+
+
+def test_killed_run_resumes_to_the_same_result(run_dir, tiny, weights, tmp_path):
+    proc = _start_run(tiny, weights, tmp_path, "--no-map")
     cache = tmp_path / "cache" / "submaps"
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
@@ -358,23 +356,7 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_helpers_exit_when_the_main_process_is_killed(tiny, weights, tmp_path):
     """SIGKILL of the main process alone (the OOM killer, ``kill -9 PID``) leaves no helper behind."""
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "apps.cli",
-            "run",
-            str(tiny),
-            "--out",
-            str(tmp_path),
-            "--weights",
-            str(weights),
-        ],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    proc = _start_run(tiny, weights, tmp_path)
     deadline = time.time() + 600
     helpers: list[int] = []
     while time.time() < deadline and proc.poll() is None and len(helpers) < 2:
