@@ -86,10 +86,8 @@ def main() -> None:
     except InputError as err:
         err_console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
         sys.exit(2)
-    except _Terminated:
-        _interrupted(143)
-    except KeyboardInterrupt:
-        _interrupted(130)
+    except KeyboardInterrupt:  # one that arrives outside a command (typer's own returns 130)
+        code = 130
     except typer.Exit as ex:
         sys.exit(ex.exit_code)
     except typer.Abort:
@@ -100,9 +98,9 @@ def main() -> None:
             err.show()
             sys.exit(err.exit_code)
         raise
+    if code == 130:
+        _interrupted(143 if _received else 130)
     if isinstance(code, int) and code != 0:
-        if code == 130:
-            _interrupted(143 if _received else 130)
         sys.exit(code)
 
 

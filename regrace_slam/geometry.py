@@ -19,9 +19,32 @@ def norms3(v: np.ndarray) -> np.ndarray:
     return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2])
 
 
+def rotation_angles(rotations: np.ndarray) -> np.ndarray:
+    """Angle (rad) of each (..., 3, 3) rotation. atan2 of the antisymmetric and trace parts keeps
+    full precision at small angles, where the devkit's acos of the trace loses digits."""
+    R = rotations
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    vee = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1
+    )
+    return np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), cos)
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle of a rotation matrix, in degrees."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.degrees(rotation_angles(np.asarray(R)[:3, :3])))
+
+
+def rigid_inverse(poses: np.ndarray) -> np.ndarray:
+    """Rigid inverse (R^T, -R^T t) of (..., 4, 4) poses, as evo takes it: pose files' rotations are
+    orthonormal only to the digits written, and a general matrix inverse would differ from evo in the
+    last digits."""
+    inv = np.zeros_like(poses)
+    Rt = np.swapaxes(poses[..., :3, :3], -1, -2)
+    inv[..., :3, :3] = Rt
+    inv[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, poses[..., :3, 3])
+    inv[..., 3, 3] = 1.0
+    return inv
 
 
 def snap_pose(T: np.ndarray, step_m: float, step_rad: float) -> np.ndarray:

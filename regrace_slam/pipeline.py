@@ -29,7 +29,13 @@ from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.model.weights import load_model
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.odometry import OdometryCache, odometry_fingerprint
-from regrace_slam.runtime import limited_threads, lower_thread_priority, reuse_freed_memory, run_in_thread
+from regrace_slam.runtime import (
+    StageSeconds,
+    limited_threads,
+    lower_thread_priority,
+    reuse_freed_memory,
+    run_in_thread,
+)
 from regrace_slam.submap_cache import SubmapCache, submap_fingerprint
 from regrace_slam.submaps import PendingSubmap
 
@@ -61,14 +67,6 @@ class SlamResult:
     calib: np.ndarray | None
     graph: PoseGraph
     config: Config  # as run: ``submaps.deskew`` decided for the sequence
-
-
-class _Timer:
-    def __init__(self):
-        self.total: dict[str, float] = {}
-
-    def add(self, key: str, seconds: float) -> None:
-        self.total[key] = self.total.get(key, 0.0) + seconds
 
 
 class SlamPipeline:
@@ -114,7 +112,7 @@ class SlamPipeline:
 
     def _run(self, sequence, max_scans: int | None, odometry, stop: threading.Event) -> SlamResult:
         sequence, n, labelled, cfg = self._open(sequence, max_scans)
-        start_wall, timer = time.perf_counter(), _Timer()
+        start_wall, timer = time.perf_counter(), StageSeconds()
         odo_cache, submap_cache = self._caches(cfg, sequence, n, labelled, odometry)
         cached = self._known_poses(odo_cache, odometry, n)
         gt = sequence.gt_poses[:n] if sequence.gt_poses is not None else None
@@ -136,7 +134,7 @@ class SlamPipeline:
                     self.on_submap(submaps[-1], objects, descriptor)
                 self._report(frontend.scans_done, len(submaps), closer)
             front = frontend.result
-        for key, seconds in {**front.seconds, **closer.seconds}.items():
+        for key, seconds in {**front.seconds, **closer.seconds.total}.items():
             timer.add(key, seconds)
         slam, submap_slam = self._write_back(front.poses, submaps, closer, timer)
         return SlamResult(
@@ -190,17 +188,16 @@ class SlamPipeline:
             )
 
     @staticmethod
-    def _write_back(odometry: np.ndarray, submaps: list[SubmapRecord], closer: LoopCloser, timer: _Timer):
+    def _write_back(odometry: np.ndarray, submaps: list[SubmapRecord], closer: LoopCloser, timer):
         """(per-scan SLAM poses, per-submap SLAM poses) from the graph's estimate."""
-        t0 = time.perf_counter()
-        estimate = closer.graph.estimate()
-        timer.add("backend", time.perf_counter() - t0)
+        with timer.timed("backend"):
+            estimate = closer.graph.estimate()
         if not submaps:
             return odometry.copy(), np.zeros((0, 4, 4))
         submap_slam = np.stack([estimate[s.id] for s in submaps])
         return scan_poses_from_submaps(odometry, submaps, submap_slam), submap_slam
 
-    def _describe(self, pending: PendingSubmap, labelled: bool, cache, timer: _Timer):
+    def _describe(self, pending: PendingSubmap, labelled: bool, cache, timer: StageSeconds):
         if cache is not None:
             hit = cache.load(pending.id)
             if hit is not None:

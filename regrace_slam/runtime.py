@@ -10,8 +10,10 @@ import contextlib
 import ctypes
 import ctypes.util
 import os
+import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import TypeVar
 
@@ -102,6 +104,24 @@ def run_in_thread(fn: Callable[[threading.Event], T], name: str) -> T:
     return outcome["result"]
 
 
+class StageSeconds:
+    """Seconds spent in each stage of a run, summed (``total``: stage -> seconds)."""
+
+    def __init__(self):
+        self.total: dict[str, float] = {}
+
+    def add(self, key: str, seconds: float) -> None:
+        self.total[key] = self.total.get(key, 0.0) + seconds
+
+    @contextlib.contextmanager
+    def timed(self, key: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(key, time.perf_counter() - t0)
+
+
 _PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 
 
@@ -112,7 +132,7 @@ def exit_with_parent(parent_pid: int) -> None:
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-            libc.prctl(_PR_SET_PDEATHSIG, 15, 0, 0, 0)  # SIGTERM
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
         except (OSError, AttributeError):
             pass
 
@@ -120,6 +140,6 @@ def exit_with_parent(parent_pid: int) -> None:
         while True:
             if os.getppid() != parent_pid:
                 os._exit(143)
-            threading.Event().wait(1.0)
+            time.sleep(1.0)
 
     threading.Thread(target=watch, name="regrace-parent-watch", daemon=True).start()

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from regrace_slam.geometry import rigid_inverse, rotation_angles
+
 
 @dataclass(frozen=True)
 class DriftBudget:
@@ -42,24 +44,6 @@ class DriftBudget:
         return trans, rot
 
 
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(T)
-    R = T[..., :3, :3]
-    out[..., :3, :3] = np.swapaxes(R, -1, -2)
-    out[..., :3, 3] = -np.einsum("...ji,...j->...i", R, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def _angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angles of (..., 3, 3) matrices, by atan2 (accurate at small angles, unlike acos)."""
-    vee = np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
-    )
-    trace = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
-    return np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), 0.5 * (trace - 1.0))
-
-
 @dataclass
 class LoopSet:
     """Loops as arrays: query and candidate node poses (odometry), their path distances (m along
@@ -74,12 +58,12 @@ class LoopSet:
 
 def odometry_consistent(loops: LoopSet, budget: DriftBudget) -> np.ndarray:
     """(L,) whether each loop agrees with the odometry chain between its two submaps."""
-    predicted = _inv(loops.query_pose) @ loops.candidate_pose
-    err = _inv(loops.measurement) @ predicted
+    predicted = rigid_inverse(loops.query_pose) @ loops.candidate_pose
+    err = rigid_inverse(loops.measurement) @ predicted
     distance = np.abs(loops.query_distance - loops.candidate_distance)
     lever = np.linalg.norm(loops.measurement[:, :3, 3], axis=1)
     tol_t, tol_r = budget.tolerances(distance, lever)
-    return (np.linalg.norm(err[:, :3, 3], axis=1) <= tol_t) & (_angle(err[:, :3, :3]) <= tol_r)
+    return (np.linalg.norm(err[:, :3, 3], axis=1) <= tol_t) & (rotation_angles(err[:, :3, :3]) <= tol_r)
 
 
 def pairwise_consistent(loops: LoopSet, budget: DriftBudget, rows: np.ndarray | None = None) -> np.ndarray:
@@ -105,15 +89,15 @@ def _agree(loops: LoopSet, budget: DriftBudget, rows: np.ndarray, transpose: boo
     if transpose:
         i, j = j, i
     # loop i = (a, b) predicts loop j = (c, d): E = inv(Z_j) @ inv(X_c) @ X_a @ Z_i @ inv(X_b) @ X_d
-    O_ca = _inv(qa[j]) @ qa[i]
-    O_bd = _inv(cb[i]) @ cb[j]
-    err = _inv(Z[j]) @ O_ca @ Z[i] @ O_bd
+    O_ca = rigid_inverse(qa[j]) @ qa[i]
+    O_bd = rigid_inverse(cb[i]) @ cb[j]
+    err = rigid_inverse(Z[j]) @ O_ca @ Z[i] @ O_bd
     distance = np.abs(sq[i] - sq[j]) + np.abs(sc[i] - sc[j])
     norms = np.linalg.norm(Z[:, :3, 3], axis=1)
     lever = np.linalg.norm(O_bd[..., :3, 3], axis=-1) + norms[i] + norms[j]
     tol_t, tol_r = budget.tolerances(distance, lever)
     # Broadcasting keeps the (R, L) layout either way round.
-    return (np.linalg.norm(err[..., :3, 3], axis=-1) <= tol_t) & (_angle(err[..., :3, :3]) <= tol_r)
+    return (np.linalg.norm(err[..., :3, 3], axis=-1) <= tol_t) & (rotation_angles(err[..., :3, :3]) <= tol_r)
 
 
 def largest_consistent_set(consistent: np.ndarray) -> np.ndarray:

@@ -33,7 +33,6 @@ INCONSISTENT_ODOMETRY = "inconsistent with the odometry"
 INCONSISTENT_LOOPS = "inconsistent with other loops"
 REMOVED_GNC = "removed by GNC verification"
 REMOVED_BY_CALLER = "removed"
-REMOVAL_REASONS = (INCONSISTENT_ODOMETRY, INCONSISTENT_LOOPS, REMOVED_GNC)
 
 
 @dataclass(eq=False)
@@ -47,7 +46,7 @@ class LoopClosure:
     T_query_candidate: np.ndarray  # (4, 4)
     information: np.ndarray  # (6, 6), rotation then translation
     weight: float = 1.0
-    status: str = LIVE  # LIVE, or why verification took it out (one of REMOVAL_REASONS)
+    status: str = LIVE  # LIVE, or why it was taken out (INCONSISTENT_*, REMOVED_GNC, REMOVED_BY_CALLER)
 
     @property
     def live(self) -> bool:
@@ -80,10 +79,10 @@ def poses_from_values(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
 class PoseGraph:
     """The back-end's pose graph. Typical use, once per submap::
 
-    graph.add_submap(submap.id, odom_pose)
-    handle = graph.add_loop(query_id, candidate_id, T_query_candidate, information)
-    removed = graph.update()          # iSAM2 step (+ GNC verification when configured)
-    poses = graph.estimate()          # {submap id: T_world_submap}
+        graph.add_submap(submap.id, odom_pose)
+        handle = graph.add_loop(query_id, candidate_id, T_query_candidate, information)
+        removed = graph.update()  # iSAM2 step, with verification of new loops
+        poses = graph.estimate()  # {submap id: T_world_submap}
     """
 
     def __init__(self, cfg: BackendConfig | None = None):
@@ -101,9 +100,8 @@ class PoseGraph:
         self._loop_slots: dict[int, int] = {}
         self._removed: list[LoopClosure] = []  # by GNC, for good
         self._set_aside: dict[int, LoopClosure] = {}  # by the consistency check, until it agrees again
-        self._pairwise_cache = np.ones((0, 0), dtype=bool)  # over _pairwise_handles
-        self._pairwise_handles: list[int] = []
-        self._pairwise_cache_index: dict[int, int] = {}
+        self._pairwise = np.ones((0, 0), dtype=bool)  # consistency of the loops in _pairwise_row
+        self._pairwise_row: dict[int, int] = {}  # loop handle -> its row there
         self._next_handle = 0
         self._unverified: set[int] = set()
         self._node_ids: list[int] = []
@@ -247,7 +245,7 @@ class PoseGraph:
             np.stack([lp.T_query_candidate for lp in loops]),
         )
         odometry_ok = odometry_consistent(loop_set, budget)
-        pairwise = self._pairwise(loops, loop_set, budget)
+        pairwise = self._pairwise_consistency(loops, loop_set, budget)
         keep = np.zeros(len(loops), dtype=bool)
         candidates = np.flatnonzero(odometry_ok)
         if candidates.size:
@@ -265,26 +263,21 @@ class PoseGraph:
                 loop.weight = 0.0
         return taken_out
 
-    def _pairwise(self, loops: list[LoopClosure], loop_set: LoopSet, budget) -> np.ndarray:
+    def _pairwise_consistency(self, loops: list[LoopClosure], loop_set: LoopSet, budget) -> np.ndarray:
         """The pairwise consistency of ``loops`` (sorted by handle), computing only the rows of loops
         not seen before: odometry measurements never change, so earlier entries still hold."""
-        handles = [lp.handle for lp in loops]
-        index = {h: k for k, h in enumerate(handles)}
-        known = [h for h in self._pairwise_handles if h in index]
-        new_rows = np.array(
-            [index[h] for h in handles if h not in self._pairwise_cache_index], dtype=np.int64
-        )
+        index = {lp.handle: k for k, lp in enumerate(loops)}
+        known = [(index[h], row) for h, row in self._pairwise_row.items() if h in index]
+        new_rows = np.array([k for h, k in index.items() if h not in self._pairwise_row], dtype=np.int64)
         out = np.ones((len(loops), len(loops)), dtype=bool)
         if known:
-            old = np.array([self._pairwise_cache_index[h] for h in known])
-            pos = np.array([index[h] for h in known])
-            out[np.ix_(pos, pos)] = self._pairwise_cache[np.ix_(old, old)]
+            pos, old = np.array(known).T
+            out[np.ix_(pos, pos)] = self._pairwise[np.ix_(old, old)]
         if new_rows.size:
             rows = pairwise_consistent(loop_set, budget, new_rows)
             out[new_rows, :] = rows
             out[:, new_rows] = rows.T
-        self._pairwise_cache, self._pairwise_handles = out, handles
-        self._pairwise_cache_index = index
+        self._pairwise, self._pairwise_row = out, index
         return out
 
     def _restore(self, loop: LoopClosure) -> None:

@@ -15,17 +15,17 @@ one when it returns none), the same pairs at every level.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from regrace_slam.config import Config
 from regrace_slam.evaluation.drift import SCALE_SHARE, drift_to_level
-from regrace_slam.evaluation.trajectory import ate_rmse, kitti_errors
 from regrace_slam.loops.closer import LoopCloser, LoopRecord
 from regrace_slam.loops.database import Retrieval
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.types import SubmapObjects
+from regrace_slam.outputs import trajectory_metrics
 from regrace_slam.registration import register_objects
 
 FALSE_LOOP_MIN_M = 50.0
@@ -66,8 +66,6 @@ class LevelResult:
     false_kept: int  # detected or injected
     injected: int
     injected_kept: int
-    slam_poses: np.ndarray = field(repr=False, default=None)
-    odometry_poses: np.ndarray = field(repr=False, default=None)
 
     @property
     def kept_share(self) -> float | None:
@@ -95,15 +93,6 @@ class LevelResult:
                 "true_kept_share": None if self.kept_share is None else round(self.kept_share, 4),
             },
         }
-
-
-def _trajectory(estimate: np.ndarray, truth: np.ndarray) -> dict:
-    t, r = kitti_errors(estimate, truth)
-    return {
-        "ate_rmse_m": round(float(ate_rmse(estimate, truth)), 4),
-        "kitti_t_err_pct": None if not np.isfinite(t) else round(t, 4),
-        "kitti_r_err_deg_100m": None if not np.isfinite(r) else round(r, 4),
-    }
 
 
 def replay_loop_stages(
@@ -198,11 +187,10 @@ def sweep_levels(
     progress=None,
 ) -> tuple[list[LevelResult], list[FalseLoop]]:
     """Level 0 (the run's own odometry) and every level of ``levels``; see the module docstring."""
-    base, slam, _ = replay_loop_stages(cfg, odometry, submaps, truth)
-    true_found = [lp for lp in base.loops if lp.is_true]
     false_loops: list[FalseLoop] = []
-    if false_loops_pct > 0:
-        infos = [lp.handle.information for lp in true_found if lp.handle is not None]
+    if false_loops_pct > 0:  # their number and information come from the loops the run finds
+        base, _, _ = replay_loop_stages(cfg, odometry, submaps, truth)
+        infos = [lp.handle.information for lp in base.loops if lp.is_true and lp.handle is not None]
         info = infos[len(infos) // 2] if infos else np.diag([1e4] * 3 + [1e2] * 3)
         count = max(1, math.ceil(false_loops_pct / 100.0 * max(len(base.loops), 1)))
         false_loops = choose_false_loops(cfg, submaps, truth, count, info, seed + 1)
@@ -219,8 +207,8 @@ def sweep_levels(
                 level_pct=level,
                 added_t_err_pct=drift.t_err_pct if drift is not None else 0.0,
                 added_r_err_deg_100m=drift.r_err_deg_100m if drift is not None else 0.0,
-                odometry=_trajectory(odo, truth),
-                slam=_trajectory(slam, truth),
+                odometry=trajectory_metrics(odo, truth, None),
+                slam=trajectory_metrics(slam, truth, None),
                 loops_found=len(found),
                 loops_true=sum(bool(lp.is_true) for lp in found),
                 true_kept=sum(bool(lp.is_true) and lp.accepted for lp in found),
@@ -229,8 +217,6 @@ def sweep_levels(
                 false_kept=sum(lp.is_true is False and lp.accepted for lp in found + injected),
                 injected=len(injected),
                 injected_kept=sum(lp.accepted for lp in injected),
-                slam_poses=slam,
-                odometry_poses=odo,
             )
         )
         if progress:

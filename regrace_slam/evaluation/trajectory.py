@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from regrace_slam.geometry import rigid_inverse, rotation_angles
+
 KITTI_SEGMENT_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 KITTI_STEP_FRAMES = 10
 
@@ -33,31 +35,9 @@ def _check_pair(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return est, gt
 
 
-def _rotation_angles(rotations: np.ndarray) -> np.ndarray:
-    """Angle (rad) of each (..., 3, 3) rotation. atan2 of the antisymmetric and trace parts keeps
-    full precision at small angles, where the devkit's acos of the trace loses digits."""
-    R = rotations
-    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    vee = np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1
-    )
-    return np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), cos)
-
-
-def _inverse(poses: np.ndarray) -> np.ndarray:
-    """Rigid inverse (R^T, -R^T t), as evo takes it: pose files' rotations are orthonormal only to
-    the digits written, and a general matrix inverse would differ from evo in the last digits."""
-    inv = np.zeros_like(poses)
-    Rt = np.swapaxes(poses[..., :3, :3], -1, -2)
-    inv[..., :3, :3] = Rt
-    inv[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, poses[..., :3, 3])
-    inv[..., 3, 3] = 1.0
-    return inv
-
-
 def _relative(poses: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """inv(poses[i]) @ poses[j] for index arrays i, j."""
-    return _inverse(poses[i]) @ poses[j]
+    return rigid_inverse(poses[i]) @ poses[j]
 
 
 def umeyama_align(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -122,8 +102,8 @@ class RelativePoseErrors:
 def relative_errors(est: np.ndarray, gt: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and rotation (rad) of inv(gt_rel) @ est_rel for each index pair (i, j)."""
     i, j = pairs[:, 0], pairs[:, 1]
-    error = _inverse(_relative(gt, i, j)) @ _relative(est, i, j)
-    return np.linalg.norm(error[:, :3, 3], axis=1), _rotation_angles(error[:, :3, :3])
+    error = rigid_inverse(_relative(gt, i, j)) @ _relative(est, i, j)
+    return np.linalg.norm(error[:, :3, 3], axis=1), rotation_angles(error[:, :3, :3])
 
 
 def rpe(est: np.ndarray, gt: np.ndarray, delta: int = 1, all_pairs: bool = False) -> RelativePoseErrors:

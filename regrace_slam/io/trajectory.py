@@ -46,6 +46,8 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(path, f"cannot read TUM trajectory ({err})") from None
     if values.shape[1] != 8:
         raise InputError(path, f"expected 8 numbers per line, found {values.shape[1]}")
+    if not np.all(np.isfinite(values)):
+        raise InputError(path, "non-finite pose value")
     poses = np.tile(np.eye(4), (values.shape[0], 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(values[:, 4:8]).as_matrix()
     poses[:, :3, 3] = values[:, 1:4]
@@ -74,9 +76,9 @@ def read_odometry(
     """(n_scans, 4, 4) T_world_scan in the LiDAR frame, from a trajectory file with one pose per scan
     (any odometry a user has, in KITTI or TUM format, LiDAR or KITTI camera frame).
 
-    The file is checked as a whole so that a bad one fails before any work: one pose per scan,
-    finite values, rotation blocks that are rotations; a camera-frame file needs the sequence's
-    calibration (``calib``: velodyne -> camera)."""
+    The file is checked as a whole so that a bad one fails before any work: finite values (by the
+    format's reader), one pose per scan, rotation blocks that are rotations; a camera-frame file
+    needs the sequence's calibration (``calib``: velodyne -> camera)."""
     from regrace_slam.io.kitti import velo_poses_from_camera
 
     path = Path(path)
@@ -89,8 +91,6 @@ def read_odometry(
     poses = read_kitti_poses(path) if fmt == "kitti" else read_tum_poses(path)[1]
     if poses.shape[0] != n_scans:
         raise InputError(path, f"{poses.shape[0]} poses for a sequence of {n_scans} scans (one per scan)")
-    if not np.all(np.isfinite(poses)):
-        raise InputError(path, f"non-finite pose value on line {_first_line(~np.isfinite(poses))}")
     R = poses[:, :3, :3]
     orthogonality = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
     bad = (orthogonality > 1e-4) | (np.linalg.det(R) < 0)
@@ -108,6 +108,3 @@ def read_odometry(
     # Start at the identity, as KISS-ICP's poses do: everything downstream takes the first scan as world.
     return np.linalg.inv(poses[0]) @ poses
 
-
-def _first_line(mask: np.ndarray) -> int:
-    return int(np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))[0]) + 1

@@ -8,7 +8,6 @@ odometry, from cached objects) and anything else that has submaps with objects a
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,6 +19,7 @@ from regrace_slam.loops.detector import LoopDetection, LoopDetector
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.registration import register_objects
+from regrace_slam.runtime import StageSeconds
 
 TRUE_LOOP_M = 2.0
 TRUE_LOOP_DEG = 5.0
@@ -84,7 +84,7 @@ class LoopCloser:
         self.graph = PoseGraph(backend or BackendConfig())
         self.detector = LoopDetector(loops or LoopConfig())
         self.loops: list[LoopRecord] = []
-        self.seconds: dict[str, float] = {"rerank": 0.0, "registration": 0.0, "backend": 0.0}
+        self.seconds = StageSeconds()  # rerank, registration, backend
         self._objects: dict[int, SubmapObjects] = {}
         self._true_poses: dict[int, np.ndarray] = {}
         self._records: dict[int, LoopRecord] = {}  # LoopClosure handle -> its record
@@ -101,11 +101,11 @@ class LoopCloser:
         """Add the submap to the graph, look for a revisit, register and add it, update iSAM2."""
         if true_pose is not None:
             self._true_poses[submap_id] = np.asarray(true_pose, dtype=np.float64)
-        with self._timed("backend"):
+        with self.seconds.timed("backend"):
             self.graph.add_submap(submap_id, odometry_pose)
         detection = record = None
         if descriptor is not None:
-            with self._timed("rerank"):
+            with self.seconds.timed("rerank"):
                 detection = self.detector.detect(descriptor, objects, timestamp)
             if detection.is_revisit:
                 record = self._register(submap_id, objects, detection)
@@ -117,12 +117,12 @@ class LoopCloser:
 
     def update(self) -> list[LoopRecord]:
         """One back-end update (iSAM2, then verification of new loops); returns the loops it removed."""
-        with self._timed("backend"):
+        with self.seconds.timed("backend"):
             return self._mark_removed(self.graph.update())
 
     def _register(self, query: int, objects: SubmapObjects, detection: LoopDetection) -> LoopRecord:
         cand = detection.candidate_id
-        with self._timed("registration"):
+        with self.seconds.timed("registration"):
             reg = register_objects(
                 objects,
                 self._objects[cand],
@@ -159,7 +159,7 @@ class LoopCloser:
         return record
 
     def _add_to_graph(self, record: LoopRecord, information: np.ndarray) -> None:
-        with self._timed("backend"):
+        with self.seconds.timed("backend"):
             record.handle = self.graph.add_loop(record.query, record.candidate, record.transform, information)
         self._records[record.handle.handle] = record
 
@@ -180,17 +180,3 @@ class LoopCloser:
     def removed(self) -> list[LoopRecord]:
         """The loops that registration accepted and the back-end's verification has taken out."""
         return [lp for lp in self.loops if lp.handle is not None and not lp.handle.live]
-
-    def _timed(self, key: str):
-        return _Stopwatch(self.seconds, key)
-
-
-class _Stopwatch:
-    def __init__(self, totals: dict[str, float], key: str):
-        self.totals, self.key = totals, key
-
-    def __enter__(self):
-        self.t0 = time.perf_counter()
-
-    def __exit__(self, *exc):
-        self.totals[self.key] = self.totals.get(self.key, 0.0) + time.perf_counter() - self.t0
