@@ -9,6 +9,7 @@ validation numbers, untrained and trained).
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -51,9 +52,25 @@ def frame_ranges(seq_dir: Path) -> str:
     return ",".join(ranges)
 
 
-def sequence_info(seq_dir: Path) -> dict:
-    """Where a sequence came from: its path and, for a simulated one, the simulator's seed and route."""
-    info: dict = {"path": str(seq_dir.resolve()), "frames": frame_ranges(seq_dir)}
+def relative_to(path: Path, folder: Path) -> str:
+    """``path`` relative to ``folder`` (the training folder): provenance names no machine's layout."""
+    return os.path.relpath(Path(path).resolve(), Path(folder).resolve())
+
+
+def provenance_command(argv: list[str], out: Path) -> str:
+    """The command as run (``argv``: the subcommand and its arguments), every argument that names an
+    existing file or folder (or the output folder) given relative to the training folder ``out``."""
+    args = argv[:1]
+    for a in argv[1:]:
+        is_path = not a.startswith("-") and (Path(a).exists() or Path(a).resolve() == Path(out).resolve())
+        args.append(relative_to(Path(a), out) if is_path else a)
+    return " ".join(shlex.quote(a) for a in ["regrace-slam", *args])
+
+
+def sequence_info(seq_dir: Path, out: Path) -> dict:
+    """Where a sequence came from: its path (relative to the training folder ``out``) and, for a
+    simulated one, the simulator's seed and route."""
+    info: dict = {"path": relative_to(seq_dir, out), "frames": frame_ranges(seq_dir)}
     world = seq_dir / "world.json"
     if world.is_file():
         try:
@@ -110,7 +127,7 @@ def register(app: typer.Typer) -> None:
         from regrace_slam.training.dataset import PlaceSet
         from regrace_slam.training.trainer import Trainer
 
-        command = " ".join(shlex.quote(a) for a in ["regrace-slam", *sys.argv[1:]])
+        command = provenance_command(sys.argv[1:], out)
         revision = git_revision()  # the code that trains, not whatever is checked out at the end
         train_dirs, val_dir = split_sequences(list(sequences), val)
         cfg = load_config(config)
@@ -185,8 +202,9 @@ def register(app: typer.Typer) -> None:
         metadata = {
             "command": command,
             "git_revision": revision,
-            "train_sequences": [sequence_info(s) for s in train_dirs],
-            "validation_sequence": sequence_info(val_dir),
+            "paths_relative_to": "the training folder (--out)",
+            "train_sequences": [sequence_info(s, out) for s in train_dirs],
+            "validation_sequence": sequence_info(val_dir, out),
             "train_submaps": len(train_set),
             "validation_submaps": len(val_set),
             "seed": cfg.training.seed,

@@ -57,3 +57,15 @@ def test_frame_ranges_name_the_frames_used(tmp_path):
     for i in [0, 1, 2, 7, 9, 10]:
         (d / "velodyne" / f"{i:06d}.bin").write_bytes(b"")
     assert frame_ranges(d) == "0-2,7,9-10"
+
+
+def test_provenance_names_paths_relative_to_the_training_folder(tmp_path):
+    from apps.train import provenance_command, sequence_info
+
+    a, b = seq(tmp_path, "a"), seq(tmp_path, "b")
+    out = tmp_path / "runs" / "t1"
+    argv = ["train", str(a), "--val", str(b), "--out", str(out), "--epochs", "5"]
+    assert provenance_command(argv, out) == (
+        "regrace-slam train ../../a/sequences/00 --val ../../b/sequences/00 --out . --epochs 5"
+    )
+    assert sequence_info(a, out)["path"] == "../../a/sequences/00"
