@@ -11,8 +11,7 @@ import warnings
 import typer
 from rich.console import Console
 
-from regrace_slam.errors import InputError
-from regrace_slam.io.kitti import InputWarning
+from regrace_slam.errors import InputError, InputWarning
 
 app = typer.Typer(
     name="regrace-slam",

@@ -15,6 +15,7 @@ from rich.table import Table
 
 from apps.progress import progress_bar
 from regrace_slam.errors import InputError
+from regrace_slam.io.atomic import output_folder
 
 console = Console()
 
@@ -93,6 +94,7 @@ def place_recognition(
     from regrace_slam.evaluation.loop_closure import RADII_M, evaluate_place_recognition_run
     from regrace_slam.evaluation.place_recognition import plot_precision_recall
 
+    output_folder(out)
     with _progress() as progress:
         cfg, sequence, subs = _prepare(sequence_dir, config_file, weights, stride_m, progress)
         task = progress.add_task("queries", total=len(subs))
@@ -109,7 +111,6 @@ def place_recognition(
     )
     for name, variant in (("embedding", run.embedding), ("consistency", run.consistency)):
         result[name] = {f"{d:g}m": m.to_dict() for d, m in variant.items()}
-    out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "place_recognition.json", result)
     plot_precision_recall(
         {
@@ -150,6 +151,7 @@ def registration(
     from regrace_slam.evaluation.loop_closure import evaluate_registration_run
     from regrace_slam.evaluation.registration_eval import plot_success_vs_distance, success_by_distance
 
+    output_folder(out)
     with _progress() as progress:
         cfg, sequence, subs = _prepare(sequence_dir, config_file, weights, stride_m, progress)
         task = progress.add_task("pairs", total=None)
@@ -172,7 +174,6 @@ def registration(
             },
         }
     )
-    out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "registration.json", result)
     plot_success_vs_distance(
         run.distances,
@@ -204,6 +205,7 @@ def drift(
     from regrace_slam.evaluation.drift_sweep import run_drift_sweep
     from regrace_slam.io.folder import open_sequence
 
+    output_folder(out)
     cfg = configured(config_file, weights)
     sequence = open_sequence(sequence_dir, **cfg.input.reader_options())
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))

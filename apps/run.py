@@ -3,7 +3,6 @@ rebuilding a finished run's map."""
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from rich.table import Table
 
 from apps.progress import progress_bar
 from regrace_slam.errors import InputError
+from regrace_slam.io.atomic import output_folder
 
 console = Console()
 
@@ -100,9 +100,10 @@ def run_slam(
     odometry: tuple[Path, str, str] | None = None,
 ) -> dict:
     from regrace_slam.io.folder import open_sequence
-    from regrace_slam.outputs import write_outputs
+    from regrace_slam.outputs import clear_run_outputs, write_outputs
     from regrace_slam.pipeline import SlamPipeline
 
+    output_folder(out)
     cfg = configured(config_file, weights, preset)
     if labels is not None:
         cfg.input.labels = labels
@@ -117,7 +118,8 @@ def run_slam(
     mode = "labels" if sequence.has_labels and cfg.input.labels != "none" else "label-free objects"
     source = f", odometry from {odometry[0]}" if odometry is not None else ""
     console.print(f"[bold]regrace-slam run[/] {sequence_dir} -> {out}  ({n} scans, {mode}{source})")
-    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        clear_run_outputs(out)
     with _progress() as progress:
         task = progress.add_task("SLAM", total=n, rate="", info="")
         start = time.perf_counter()
@@ -215,12 +217,16 @@ def register(app: typer.Typer) -> None:
         from regrace_slam.io.folder import open_sequence
         from regrace_slam.io.trajectory import read_kitti_poses
         from regrace_slam.mapping import write_map
+        from regrace_slam.outputs import read_run_info
 
-        info_path = run_dir / "run.json"
-        if not info_path.is_file():
-            raise InputError(info_path, "not a finished run folder (run.json missing)")
-        info = json.loads(info_path.read_text())
+        if not voxel > 0.0:
+            raise InputError(None, f"--voxel must be a positive size in metres, not {voxel:g}")
+        info = read_run_info(run_dir)
         poses = read_kitti_poses(run_dir / "poses_slam.txt")
+        if poses.shape[0] != info["scans"]:
+            raise InputError(
+                run_dir / "poses_slam.txt", f"{poses.shape[0]} poses for the run's {info['scans']} scans"
+            )
         config_path = run_dir / "config.yaml"
         cfg = load_config(config_path if config_path.is_file() else None)
         options = {**cfg.input.reader_options(), "labels": info["labels"]}

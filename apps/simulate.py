@@ -16,15 +16,16 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from regrace_slam.config import load_config
+from regrace_slam.config import load_config, with_overrides
 from regrace_slam.errors import InputError
+from regrace_slam.io.atomic import output_folder
 
 
 def register(app: typer.Typer) -> None:
     @app.command("simulate")
     def simulate_command(
         out: Path = typer.Option(..., "--out", help="output root; the sequence goes to OUT/sequences/XX"),
-        route: str = typer.Option(None, "--route", help="route preset: tiny, town, kitti-like"),
+        route: str = typer.Option(None, "--route", help="route preset: tiny, town, revisits, kitti-like"),
         trajectory: Path = typer.Option(
             None, "--trajectory", help="a KITTI pose file (camera frame) to build the city around"
         ),
@@ -43,9 +44,9 @@ def register(app: typer.Typer) -> None:
 
         if route is not None and trajectory is not None:
             raise InputError(trajectory, "give either --route or --trajectory, not both")
-        cfg = load_config(config).simulation
-        updates = {k: v for k, v in (("seed", seed), ("sequence", sequence)) if v is not None}
-        cfg = cfg.model_copy(update=updates)
+        overrides = {"simulation.seed": seed, "simulation.sequence": sequence}
+        cfg = with_overrides(load_config(config), overrides).simulation
+        output_folder(out)
         console = Console(stderr=True)
         start = time.perf_counter()
         with Progress(

@@ -121,7 +121,8 @@ def register(app: typer.Typer) -> None:
         """Train the descriptor network with batch-hard triplet + similarity BCE; validate every epoch."""
         import torch
 
-        from regrace_slam.config import load_config
+        from regrace_slam.config import load_config, with_overrides
+        from regrace_slam.io.atomic import output_folder
         from regrace_slam.model.presets import cpu_config as make_cpu_config
         from regrace_slam.training.cache import build_sequence_cache, cache_folder
         from regrace_slam.training.dataset import PlaceSet
@@ -133,8 +134,8 @@ def register(app: typer.Typer) -> None:
         cfg = load_config(config)
         if cpu_config:
             cfg = make_cpu_config(cfg)
-        updates = {k: v for k, v in (("epochs", epochs), ("refine_epochs", refine_epochs)) if v is not None}
-        cfg = cfg.model_copy(update={"training": cfg.training.model_copy(update=updates)})
+        cfg = with_overrides(cfg, {"training.epochs": epochs, "training.refine_epochs": refine_epochs})
+        output_folder(out)
         if threads:
             torch.set_num_threads(threads)
         cache_root = cache or out / "cache"

@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from regrace_slam.errors import InputError
 
@@ -316,8 +316,9 @@ class SimulationConfig(Section):
     """Simulated KITTI-format sequences: a procedural city and an HDL-64E (DESIGN.md section 8)."""
 
     seed: int = 0
-    route: str = Field("town", description="preset route: tiny, town, kitti-like")
-    sequence: str = "00"
+    route: str = Field("town", description="preset route: tiny, town, revisits, kitti-like")
+    sequence: str = Field("00", pattern=r"^[A-Za-z0-9_.-]+$",
+                          description="a folder name (letters, digits, '_', '-', '.'), not a path")
     azimuth_steps: int = Field(2083, ge=64, description="columns per revolution")
     rate_hz: float = Field(10.0, gt=0)
     max_range_m: float = Field(120.0, gt=0)
@@ -329,6 +330,13 @@ class SimulationConfig(Section):
     dropout: float = Field(0.015, ge=0, lt=1, description="random loss of returns")
     traffic: bool = Field(True, description="oncoming moving vehicles")
     plot: bool = Field(True, description="write a top-down PNG of the world and route")
+
+    @field_validator("sequence")
+    @classmethod
+    def _folder_name(cls, name: str) -> str:
+        if set(name) == {"."}:
+            raise ValueError(f"{name!r} is not a folder name")
+        return name
 
 
 class Config(Section):
@@ -373,6 +381,24 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+def with_overrides(cfg: Config, overrides: dict[str, object], source: str = "command line") -> Config:
+    """``cfg`` with dotted keys set (``{"simulation.seed": 3}``; a None value leaves a key as it is),
+    validated as a whole: a command-line value breaks the same rules as one in a file, and says so
+    with its dotted key."""
+    tree: dict = {}
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        *parents, leaf = key.split(".")
+        node = tree
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    if not tree:
+        return cfg
+    return config_from_dict(_merge(cfg.model_dump(mode="json"), tree), source)
+
+
 def load_config(path: str | Path | None, base: Config | None = None) -> Config:
     """The configuration in ``path`` (YAML) over ``base`` (the defaults when None); ``base`` alone
     when ``path`` is None."""
@@ -383,6 +409,8 @@ def load_config(path: str | Path | None, base: Config | None = None) -> Config:
         raise ConfigError(path, "configuration file not found")
     try:
         data = yaml.safe_load(path.read_text())
+    except UnicodeDecodeError:
+        raise ConfigError(path, "not a text file (a configuration is YAML)") from None
     except yaml.YAMLError as err:
         raise ConfigError(path, f"not valid YAML ({err})") from None
     if data is not None and not isinstance(data, dict):

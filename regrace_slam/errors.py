@@ -15,3 +15,8 @@ class InputError(ValueError):
 
     def __reduce__(self):  # survives pickling (the front-end process sends its errors to the parent)
         return (type(self), (self.path, self.problem))
+
+
+class InputWarning(UserWarning):
+    """A recoverable problem (points dropped, a metric that cannot be computed): the CLI shows it as
+    one warning line and carries on."""

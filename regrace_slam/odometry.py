@@ -4,15 +4,14 @@ second run, or a resumed one, does not recompute what it already has."""
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 
 from regrace_slam.config import OdometryConfig, decide_deskew
 from regrace_slam.geometry import deskew_points, snap_pose
-from regrace_slam.io.atomic import atomic_path
 from regrace_slam.io.kitti import Frame
+from regrace_slam.io.store import fingerprint, load_arrays, save_arrays
 
 
 def kiss_config(cfg: OdometryConfig):
@@ -129,17 +128,15 @@ def odometry_fingerprint(cfg: OdometryConfig, sequence, n_scans: int, external=N
     if external is not None:
         poses = np.ascontiguousarray(np.asarray(external, dtype=np.float64)[:n_scans])
         content["external"] = hashlib.sha256(poses.tobytes()).hexdigest()
-    payload = json.dumps(
+    return fingerprint(
         {
             **content,
             "cfg": for_sequence(cfg, sequence).model_dump(mode="json"),
             "root": str(Path(sequence.root).resolve()),
             "n": n_scans,
             "elevation_correction_deg": getattr(sequence, "elevation_correction_deg", 0.0),
-        },
-        sort_keys=True,
+        }
     )
-    return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
 class OdometryCache:
@@ -150,20 +147,15 @@ class OdometryCache:
         self.fingerprint = fingerprint
 
     def load(self) -> np.ndarray:
-        """The cached poses (K, 4, 4); empty when there is no valid cache."""
-        if not self.path.is_file():
+        """The cached poses (K, 4, 4); empty when there is no valid cache (a damaged one is warned)."""
+        data = load_arrays(self.path, self.fingerprint, ("poses",))
+        if data is None or data["poses"].ndim != 3 or data["poses"].shape[1:] != (4, 4):
             return np.zeros((0, 4, 4))
-        try:
-            with np.load(self.path) as data:
-                if str(data["fingerprint"]) != self.fingerprint:
-                    return np.zeros((0, 4, 4))
-                return data["poses"].astype(np.float64)
-        except (OSError, KeyError, ValueError):
-            return np.zeros((0, 4, 4))
+        return data["poses"].astype(np.float64)
 
     def save(self, poses: np.ndarray | list[np.ndarray]) -> None:
-        with atomic_path(self.path) as tmp:
-            np.savez(tmp, poses=np.asarray(poses, dtype=np.float64), fingerprint=self.fingerprint)
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        save_arrays(self.path, self.fingerprint, {"poses": poses})
 
 
 def run_odometry(

@@ -5,12 +5,14 @@ from __future__ import annotations
 import csv
 import json
 import resource
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from regrace_slam.config import Config, dump_config, resolve_deskew
-from regrace_slam.io.atomic import atomic_open, atomic_write_text
+from regrace_slam.errors import InputError, InputWarning
+from regrace_slam.io.atomic import atomic_open, atomic_write_text, output_folder
 from regrace_slam.io.kitti import camera_poses_from_velo
 from regrace_slam.io.trajectory import write_kitti_poses, write_tum_poses
 from regrace_slam.pipeline import SlamResult
@@ -37,11 +39,22 @@ def trajectory_metrics(estimate: np.ndarray, truth: np.ndarray | None, calib: np
 def run_metrics(result: SlamResult) -> dict:
     accepted = [lp for lp in result.loops if lp.accepted]
     known = result.ground_truth is not None
+    odometry = trajectory_metrics(result.odometry, result.ground_truth, result.calib)
+    if known and odometry["kitti_t_err_pct"] is None:
+        from regrace_slam.evaluation.trajectory import KITTI_SEGMENT_LENGTHS_M, path_distances
+
+        warnings.warn(
+            f"sequence {result.sequence}: the KITTI drift metric is n/a, the ground truth is "
+            f"{path_distances(result.ground_truth)[-1]:.1f} m long and its shortest segment "
+            f"{KITTI_SEGMENT_LENGTHS_M[0]:.0f} m",
+            InputWarning,
+            stacklevel=2,
+        )
     return {
         "sequence": result.sequence,
         "scans": int(result.odometry.shape[0]),
         "submaps": len(result.submaps),
-        "odometry": trajectory_metrics(result.odometry, result.ground_truth, result.calib),
+        "odometry": odometry,
         "slam": trajectory_metrics(result.slam, result.ground_truth, result.calib),
         "loops": {
             "accepted": len(accepted),
@@ -126,22 +139,53 @@ def write_plots(out: Path, result: SlamResult) -> None:
         title=f"sequence {result.sequence}: {len(loops)} loop closures",
     )
     if gt is not None:
-        steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
-        distance = np.concatenate([[0.0], np.cumsum(steps)])
+        from regrace_slam.evaluation.trajectory import path_distances
+
         plot_errors(
             out / "errors.png",
-            distance,
+            path_distances(gt),
             position_errors(result.odometry, gt),
             position_errors(result.slam, gt),
             title=f"sequence {result.sequence}",
         )
 
 
+RUN_INFO = "run.json"
+# Every file a run writes, so that a new run into the same folder never leaves a mix of two runs.
+RUN_OUTPUTS = (
+    *(f"{stem}{suffix}" for stem in ("poses_odometry", "poses_slam")
+      for suffix in (".txt", ".tum", "_camera.txt", "_camera.tum")),
+    "loops.csv", "graph.g2o", "config.yaml", "trajectory.png", "errors.png", "map.ply", "metrics.json",
+    RUN_INFO,
+)
+
+
+def clear_run_outputs(out: Path) -> None:
+    """Remove an earlier run's outputs from ``out`` (its cache is the pipeline's to keep or drop)."""
+    for name in RUN_OUTPUTS:
+        (Path(out) / name).unlink(missing_ok=True)
+
+
+def read_run_info(run_dir: Path) -> dict:
+    """A finished run's ``run.json`` (what ``regrace-slam map`` needs), checked."""
+    path = Path(run_dir) / RUN_INFO
+    if not path.is_file():
+        raise InputError(path, "not a finished run folder (run.json missing)")
+    try:
+        info = json.loads(path.read_text())
+        info = {"sequence_dir": str(info["sequence_dir"]), "labels": str(info["labels"]),
+                "scans": int(info["scans"])}
+    except (ValueError, KeyError, TypeError) as err:
+        raise InputError(path, f"not a readable run description ({type(err).__name__}: {err})") from None
+    return info
+
+
 def write_outputs(
     out: Path, result: SlamResult, cfg: Config, sequence=None, write_map: bool = True, progress=None
 ) -> dict:
     """Write every output file of a run; returns the metrics dictionary."""
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out)
+    clear_run_outputs(out)
     write_trajectories(out, "poses_odometry", result.scan_times, result.odometry, result.calib)
     write_trajectories(out, "poses_slam", result.scan_times, result.slam, result.calib)
     write_loops_csv(out / "loops.csv", result)
@@ -158,5 +202,5 @@ def write_outputs(
     if sequence is not None:  # what ``regrace-slam map`` needs to fuse the scans again
         info = {"sequence_dir": str(Path(sequence.root).resolve()), "labels": cfg.input.labels}
         info["scans"] = int(result.odometry.shape[0])
-        atomic_write_text(out / "run.json", json.dumps(info, indent=2) + "\n")
+        atomic_write_text(out / RUN_INFO, json.dumps(info, indent=2) + "\n")
     return metrics

@@ -50,6 +50,17 @@ _INDEX_TO_RAW = np.asarray(LEARNING_CLASSES, dtype=np.uint16)
 _INDEX_COLOURS = np.asarray([_COLOURS[c] for c in LEARNING_CLASSES], dtype=np.float64)
 
 
+_KNOWN_RAW = np.zeros(1 << 16, dtype=bool)
+_KNOWN_RAW[list(RAW_NAMES)] = True
+
+
+def unknown_ids(raw: np.ndarray) -> np.ndarray:
+    """The raw ids in ``raw`` that are not SemanticKITTI classes (sorted, unique)."""
+    raw = np.asarray(raw, dtype=np.uint32) & 0xFFFF
+    bad = ~_KNOWN_RAW[raw]
+    return np.unique(raw[bad]) if bad.any() else np.zeros(0, dtype=np.uint32)
+
+
 def raw_to_index(raw: np.ndarray) -> np.ndarray:
     """Learning-class index of each raw semantic id (unknown ids count as unlabeled)."""
     return _RAW_TO_INDEX[np.asarray(raw, dtype=np.uint32) & 0xFFFF]

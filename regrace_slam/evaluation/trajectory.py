@@ -43,16 +43,18 @@ def _relative(poses: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
 def umeyama_align(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R (3,3), t (3,)): the rigid transform, no scale, that best maps ``est_xyz`` (N,3) onto
     ``gt_xyz`` (N,3) in least squares, ``gt ~ est @ R.T + t``. Umeyama 1991 as evo implements it;
-    the reflection case is excluded."""
+    the reflection case is excluded.
+
+    Where the positions are coincident or collinear (a car that never moves, a straight drive) the
+    transform is not unique, but every minimiser gives the same residuals: one of them is returned, so
+    the ATE is defined for any trajectory."""
     x = np.asarray(est_xyz, dtype=np.float64)
     y = np.asarray(gt_xyz, dtype=np.float64)
     if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"need two (N, 3) point sets of equal shape, got {x.shape} and {y.shape}")
     mx, my = x.mean(axis=0), y.mean(axis=0)
     cov = (y - my).T @ (x - mx) / len(x)
-    u, d, vt = np.linalg.svd(cov)
-    if np.count_nonzero(d > np.finfo(d.dtype).eps) < 2:
-        raise ValueError("positions are degenerate (coincident or collinear): alignment is undefined")
+    u, _, vt = np.linalg.svd(cov)
     s = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0.0:
         s[2, 2] = -1.0

@@ -10,6 +10,31 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
+from regrace_slam.errors import InputError
+
+
+def output_folder(path: str | Path) -> Path:
+    """``path``, checked to be a folder that outputs can be written into, or one error naming it:
+    before any work, so that an unusable ``--out`` costs nothing. Folders the check creates are
+    removed again; the writers create them when they write."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(path, "the output folder exists and is not a folder")
+    missing = [p for p in [path, *path.parents] if not p.exists()]
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+        for folder in missing:
+            folder.rmdir()
+    except NotADirectoryError:
+        raise InputError(path, "cannot create the output folder: a parent is a file") from None
+    except PermissionError:
+        raise InputError(path, "no permission to write into the output folder") from None
+    except OSError as err:
+        raise InputError(path, f"cannot write into the output folder ({err.strerror or err})") from None
+    return path
+
 
 def _umask() -> int:
     mask = os.umask(0)

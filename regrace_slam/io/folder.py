@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import contextlib
 import io
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from regrace_slam.errors import InputError
-from regrace_slam.io.kitti import SCAN_PERIOD_S, Frame, InputWarning, KittiSequence, ScanSequence
+from regrace_slam.io.kitti import SCAN_PERIOD_S, Frame, KittiSequence, ScanSequence, unusable_points
 
 
 class FolderSequence(ScanSequence):
@@ -47,13 +46,15 @@ class FolderSequence(ScanSequence):
         path = self.scan_files[index]
         if path.suffix == ".bin" and path.stat().st_size % 16 != 0:
             raise InputError(path, f"size {path.stat().st_size} bytes is not a multiple of 16")
-        points, _ = self._dataset.read_point_cloud(str(path))
-        finite = np.isfinite(points).all(axis=1)
-        if not finite.all():
-            warnings.warn(
-                f"{path}: dropped {int((~finite).sum())} non-finite points", InputWarning, stacklevel=2
-            )
-            points = points[finite]
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                points, _ = self._dataset.read_point_cloud(str(path))
+            points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        except Exception as err:  # open3d and the other readers raise their own types for bad files
+            raise InputError(path, f"not a readable point cloud ({type(err).__name__}: {err})") from None
+        keep = unusable_points(path, points)
+        if keep is not None:
+            points = points[keep]
         if points.shape[0] == 0:
             raise InputError(path, "empty scan (no points)")
         return Frame(

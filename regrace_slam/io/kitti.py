@@ -17,15 +17,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from regrace_slam.errors import InputError
+from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.io.trajectory import read_kitti_poses
-from regrace_slam.semantics import NUM_CLASSES
+from regrace_slam.semantics import NUM_CLASSES, unknown_ids
 
 SCAN_PERIOD_S = 0.1  # timestamps of a sequence without times.txt: a 10 Hz sensor
-
-
-class InputWarning(UserWarning):
-    """Recoverable problems in input data (e.g. non-finite points that were dropped)."""
 
 
 @dataclass
@@ -47,8 +43,12 @@ def read_calib(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "calibration file not found")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (a KITTI calib.txt holds lines 'NAME: numbers')") from None
     entries: dict[str, str] = {}
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         if ":" in line:
             key, value = line.split(":", 1)
             entries[key.strip()] = value
@@ -62,6 +62,11 @@ def read_calib(path: str | Path) -> np.ndarray:
         raise InputError(path, f"'Tr:' line must hold 12 finite numbers, found {values.size}")
     tr = np.eye(4)
     tr[:3, :4] = values.reshape(3, 4)
+    # KITTI's own Tr is orthonormal to 1e-6; a block that is not a rotation cannot be inverted, or
+    # would shear every pose it converts.
+    rot = tr[:3, :3]
+    if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-3 or np.linalg.det(rot) < 0.0:
+        raise InputError(path, "the 'Tr:' line's 3x3 block is not a rotation matrix")
     return tr
 
 
@@ -76,9 +81,41 @@ def read_times(path: str | Path) -> np.ndarray:
         raise InputError(path, f"malformed timestamps ({err})") from None
     if times.ndim != 1 or times.size == 0:
         raise InputError(path, "expected one timestamp per line")
-    if not np.all(np.isfinite(times)):
-        raise InputError(path, "non-finite timestamp")
+    bad = np.flatnonzero(~np.isfinite(times))
+    if bad.size:
+        raise InputError(path, f"line {bad[0] + 1}: non-finite timestamp")
+    back = np.flatnonzero(np.diff(times) <= 0.0)
+    if back.size:
+        k = back[0] + 1
+        raise InputError(
+            path, f"line {k + 1}: timestamp {times[k]:g} is not later than line {k}'s {times[k - 1]:g} "
+            "(scan times must increase)"
+        )
     return times
+
+
+# No LiDAR measures beyond a few hundred metres: a point farther away is a corrupt value, and one
+# such point would stretch every voxel grid it enters over the whole float range.
+IMPLAUSIBLE_RANGE_M = 1000.0
+
+
+def unusable_points(path: Path, points: np.ndarray) -> np.ndarray | None:
+    """The mask of points to keep (None: all of them), after one warning line naming the file, for
+    points with non-finite coordinates or beyond ``IMPLAUSIBLE_RANGE_M``."""
+    xyz = points[:, :3]
+    # One reduction over the whole array first: the per-point one costs 3 ms a scan.
+    with np.errstate(invalid="ignore"):
+        if np.isfinite(points).all() and np.abs(xyz).max() <= IMPLAUSIBLE_RANGE_M:
+            return None
+        finite = np.isfinite(points).all(axis=1)
+        near = (np.abs(xyz) <= IMPLAUSIBLE_RANGE_M).all(axis=1)
+    problems = []
+    if (~finite).any():
+        problems.append(f"{int((~finite).sum())} with NaN or infinite values")
+    if (finite & ~near).any():
+        problems.append(f"{int((finite & ~near).sum())} farther than {IMPLAUSIBLE_RANGE_M:.0f} m")
+    warnings.warn(f"{path}: dropped points, {' and '.join(problems)}", InputWarning, stacklevel=3)
+    return finite & near
 
 
 def read_bin(path: Path) -> np.ndarray:
@@ -100,7 +137,18 @@ def read_label(path: Path, expected: int, scan: Path) -> tuple[np.ndarray, np.nd
     if size % 4 != 0 or size // 4 != expected:
         raise InputError(path, f"{size // 4} labels for {expected} points in {scan.name}")
     raw = np.fromfile(path, dtype=np.uint32)
-    return (raw & 0xFFFF).astype(np.uint16), (raw >> 16).astype(np.uint16)
+    semantic = (raw & 0xFFFF).astype(np.uint16)
+    unknown = unknown_ids(semantic)
+    if unknown.size:
+        count = int(np.isin(semantic, unknown).sum())
+        warnings.warn(
+            f"{path}: {count} labels hold ids that are not SemanticKITTI classes "
+            f"({', '.join(map(str, unknown[:5].tolist()))}{', ...' if unknown.size > 5 else ''}); "
+            "read as unlabeled",
+            InputWarning,
+            stacklevel=2,
+        )
+    return semantic, (raw >> 16).astype(np.uint16)
 
 
 def velo_poses_from_camera(poses_cam: np.ndarray, tr: np.ndarray) -> np.ndarray:
@@ -284,7 +332,7 @@ class KittiSequence(ScanSequence):
         return self.label_dir is not None
 
     def frame(self, index: int) -> Frame:
-        """Scan ``index`` with its labels (and probabilities), non-finite points dropped."""
+        """Scan ``index`` with its labels (and probabilities), unusable points dropped."""
         scan_file = self.scan_files[index]
         xyzi = read_bin(scan_file)
         frame = Frame(
@@ -301,21 +349,15 @@ class KittiSequence(ScanSequence):
             frame.semantic, frame.instance = read_label(label_file, xyzi.shape[0], scan_file)
             if self.probability_dir is not None:
                 frame.probabilities = self._read_probabilities(scan_file, xyzi.shape[0])
-        # One reduction over the whole array first: the per-point one costs 3 ms a scan.
-        finite = None if np.isfinite(xyzi).all() else np.isfinite(xyzi).all(axis=1)
+        finite = unusable_points(scan_file, xyzi)
         if finite is not None:
-            warnings.warn(
-                f"{scan_file}: dropped {int((~finite).sum())} points with NaN or infinite values",
-                InputWarning,
-                stacklevel=2,
-            )
             frame.points, frame.intensity = frame.points[finite], frame.intensity[finite]
             for field in ("semantic", "instance", "probabilities"):
                 value = getattr(frame, field)
                 if value is not None:
                     setattr(frame, field, value[finite])
             if frame.points.shape[0] == 0:
-                raise InputError(scan_file, "empty scan (no finite points)")
+                raise InputError(scan_file, "empty scan (no usable points)")
         return frame
 
     def _read_probabilities(self, scan_file: Path, expected: int) -> np.ndarray | None:

@@ -3,57 +3,39 @@ recluster. Writes are atomic; a file written under another object configuration 
 
 from __future__ import annotations
 
-import hashlib
-import json
-import zipfile
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from regrace_slam.config import ObjectConfig
-from regrace_slam.errors import InputError
-from regrace_slam.io.atomic import atomic_open
+from regrace_slam.errors import InputError, InputWarning
+from regrace_slam.io.store import fingerprint, load_arrays, read_arrays, save_arrays
 from regrace_slam.objects.types import SubmapObjects
 
-FORMAT_VERSION = 1
-_ARRAYS = ("centres", "points", "normals", "labels", "voxel_counts")
+_ARRAYS = ("submap_id", "centres", "points", "normals", "labels", "voxel_counts")
 
 
 def config_key(cfg: ObjectConfig, mode: str = "semantic") -> str:
     """A short digest of everything that changes the objects of a submap."""
-    text = json.dumps({"mode": mode, **cfg.model_dump(mode="json")}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return fingerprint({"mode": mode, **cfg.model_dump(mode="json")})
 
 
-def save_objects(path: str | Path, objs: SubmapObjects, key: str = "") -> None:
-    """Write ``objs`` to ``path`` (compressed .npz, atomically); ``key`` tags the configuration."""
-    with atomic_open(path, "wb") as fh:
-        np.savez_compressed(
-            fh,
-            format_version=np.int64(FORMAT_VERSION),
-            submap_id=np.int64(objs.submap_id),
-            config_key=np.str_(key),
-            centres=np.asarray(objs.centres, dtype=np.float32),
-            points=np.asarray(objs.points, dtype=np.float32),
-            normals=np.asarray(objs.normals, dtype=np.float32),
-            labels=np.asarray(objs.labels, dtype=np.uint16),
-            voxel_counts=np.asarray(objs.voxel_counts, dtype=np.int64),
-        )
+def object_arrays(objs: SubmapObjects) -> dict[str, np.ndarray]:
+    """The arrays a submap's objects are stored as (in every cache that holds objects)."""
+    return {
+        "submap_id": np.int64(objs.submap_id),
+        "centres": np.asarray(objs.centres, dtype=np.float32),
+        "points": np.asarray(objs.points, dtype=np.float32),
+        "normals": np.asarray(objs.normals, dtype=np.float32),
+        "labels": np.asarray(objs.labels, dtype=np.uint16),
+        "voxel_counts": np.asarray(objs.voxel_counts, dtype=np.int64),
+    }
 
 
-def stored_key(path: str | Path) -> str:
-    """The configuration key a file was written with ("" when none)."""
-    return str(_read(Path(path))["config_key"])
-
-
-def load_objects(path: str | Path) -> SubmapObjects:
-    """The objects stored in ``path``; InputError naming the file when it is missing or malformed."""
-    path = Path(path)
-    return _objects(path, _read(path))
-
-
-def _objects(path: Path, data: dict[str, np.ndarray]) -> SubmapObjects:
+def objects_from_arrays(path: Path, data: dict[str, np.ndarray]) -> SubmapObjects:
+    """Objects back from ``object_arrays``; InputError naming ``path`` when the arrays disagree."""
     centres, points, normals = data["centres"], data["points"], data["normals"]
     labels, counts = data["labels"], data["voxel_counts"]
     m = centres.shape[0] if centres.ndim == 2 else -1
@@ -81,24 +63,16 @@ def _objects(path: Path, data: dict[str, np.ndarray]) -> SubmapObjects:
     )
 
 
-def _read(path: Path) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        raise InputError(path, "object file not found")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            missing = [
-                k for k in ("format_version", "submap_id", "config_key", *_ARRAYS) if k not in npz.files
-            ]
-            if missing:
-                raise InputError(path, f"not an object file: missing {', '.join(missing)}")
-            data = {k: npz[k] for k in npz.files}
-    except InputError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise InputError(path, f"cannot read object file ({err})") from None
-    if int(data["format_version"]) != FORMAT_VERSION:
-        raise InputError(path, f"object file format {int(data['format_version'])}, expected {FORMAT_VERSION}")
-    return data
+def save_objects(path: str | Path, objs: SubmapObjects, key: str = "") -> None:
+    """Write ``objs`` to ``path`` (compressed, atomically); ``key`` tags the configuration."""
+    save_arrays(path, key, object_arrays(objs), compress=True)
+
+
+def load_objects(path: str | Path) -> SubmapObjects:
+    """The objects stored in ``path``; InputError naming the file when it is missing or malformed."""
+    path = Path(path)
+    _, data = read_arrays(path, _ARRAYS)
+    return objects_from_arrays(path, data)
 
 
 class ObjectCache:
@@ -115,16 +89,16 @@ class ObjectCache:
         return self.folder / f"{int(submap_id):06d}.npz"
 
     def load(self, submap_id: int) -> SubmapObjects | None:
+        """The stored objects; None when missing, of another configuration, or damaged (warned)."""
         path = self.path(submap_id)
-        if not path.is_file():
+        data = load_arrays(path, self.key, _ARRAYS)
+        if data is None:
             return None
         try:
-            data = _read(path)
-            if str(data["config_key"]) != self.key:
-                return None
-            return _objects(path, data)
-        except InputError:
-            return None  # a damaged file is recomputed, like a missing one
+            return objects_from_arrays(path, data)
+        except InputError as err:
+            warnings.warn(f"{err}; recomputing it", InputWarning, stacklevel=2)
+            return None
 
     def store(self, objs: SubmapObjects) -> Path:
         path = self.path(objs.submap_id)

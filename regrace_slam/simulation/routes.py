@@ -46,6 +46,17 @@ PRESETS: dict[str, Preset] = {
         tuple(_loop(0, 0, 3, 2) + [(1, 0), (2, 0), (2, 1), (3, 1), (3, 0), (2, 0), (1, 0)]),
         12.0,
     ),
+    # Training worlds: every street of a 3 x 3 grid driven two to four times, in both directions
+    # (so in both lanes, some 3 m apart): the positives a descriptor must learn are other passes.
+    "revisits": Preset(
+        "revisits", (3, 3), (60.0, 84.0),
+        tuple(
+            _loop(0, 0, 2, 2)
+            + [(1, 0), (1, 1), (1, 2), (0, 2), (0, 1), (0, 0), (1, 0), (1, 1), (0, 1), (0, 2), (1, 2),
+               (2, 2), (2, 1), (2, 0), (1, 0), (1, 1), (2, 1)]
+        ),
+        12.0,
+    ),
     # About KITTI 00's 3.7 km, with revisits of both kinds.
     "kitti-like": Preset(
         "kitti-like", (6, 4), (68.0, 104.0),

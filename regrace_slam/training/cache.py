@@ -9,8 +9,6 @@ object files that match the object configuration.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,8 +17,8 @@ import numpy as np
 
 from regrace_slam.config import Config, resolve_deskew
 from regrace_slam.errors import InputError
-from regrace_slam.io.atomic import atomic_path
 from regrace_slam.io.kitti import kitti_scans_compensated
+from regrace_slam.io.store import fingerprint, load_arrays, read_arrays, save_arrays
 from regrace_slam.objects.cache import ObjectCache, load_objects
 from regrace_slam.objects.types import SubmapObjects
 
@@ -50,6 +48,9 @@ class CachedSequence:
         return load_objects(self.cache_dir / self.files[k])
 
 
+_INDEX_ARRAYS = ("name", "submap_ids", "poses", "timestamps", "files")
+
+
 def write_index(
     cache_dir: Path,
     name: str,
@@ -57,62 +58,50 @@ def write_index(
     poses: np.ndarray | list[np.ndarray],
     timestamps: np.ndarray | list[float],
     files: list[str],
-    fingerprint: str,
+    key: str,
 ) -> CachedSequence:
-    with atomic_path(cache_dir / INDEX_FILE) as tmp, open(tmp, "wb") as fh:
-        np.savez(
-            fh,
-            name=np.str_(name),
-            submap_ids=np.asarray(submap_ids, np.int64),
-            poses=np.asarray(poses, np.float64).reshape(-1, 4, 4),
-            timestamps=np.asarray(timestamps, np.float64),
-            files=np.asarray(files, dtype=np.str_),
-            fingerprint=np.str_(fingerprint),
-        )
+    arrays = {
+        "name": np.str_(name),
+        "submap_ids": np.asarray(submap_ids, np.int64),
+        "poses": np.asarray(poses, np.float64).reshape(-1, 4, 4),
+        "timestamps": np.asarray(timestamps, np.float64),
+        "files": np.asarray(files, dtype=np.str_),
+    }
+    save_arrays(cache_dir / INDEX_FILE, key, arrays)
     return read_index(cache_dir)
 
 
+def _sequence(cache_dir: Path, data: dict[str, np.ndarray]) -> CachedSequence:
+    return CachedSequence(
+        str(data["name"]),
+        cache_dir,
+        data["submap_ids"],
+        data["poses"].reshape(-1, 4, 4),
+        data["timestamps"],
+        [str(x) for x in data["files"]],
+    )
+
+
 def read_index(cache_dir: Path) -> CachedSequence:
-    path = cache_dir / INDEX_FILE
-    try:
-        with np.load(path) as f:
-            return CachedSequence(
-                str(f["name"]),
-                cache_dir,
-                f["submap_ids"],
-                f["poses"].reshape(-1, 4, 4),
-                f["timestamps"],
-                [str(x) for x in f["files"]],
-            )
-    except (OSError, KeyError, ValueError) as err:
-        raise InputError(path, f"unreadable cache index ({err})") from None
-
-
-def index_fingerprint(cache_dir: Path) -> str | None:
-    path = cache_dir / INDEX_FILE
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path) as f:
-            return str(f["fingerprint"])
-    except (OSError, KeyError, ValueError):
-        return None
+    _, data = read_arrays(cache_dir / INDEX_FILE, _INDEX_ARRAYS)
+    return _sequence(cache_dir, data)
 
 
 def cache_fingerprint(seq_dir: Path, cfg: Config) -> str:
     """Changes whenever the sequence or a setting that shapes the cached objects changes."""
     seq_dir = Path(seq_dir).resolve()
     scans = sorted((seq_dir / "velodyne").glob("*.bin"))
-    key = {
-        "sequence": str(seq_dir),
-        "scans": len(scans),
-        "last_scan_bytes": scans[-1].stat().st_size if scans else 0,
-        "input": cfg.input.model_dump(mode="json"),
-        "submaps": cfg.submaps.model_dump(mode="json"),
-        "objects": cfg.objects.model_dump(mode="json"),
-        "training_stride_m": cfg.training.submap_stride_m,
-    }
-    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return fingerprint(
+        {
+            "sequence": str(seq_dir),
+            "scans": len(scans),
+            "last_scan_bytes": scans[-1].stat().st_size if scans else 0,
+            "input": cfg.input.model_dump(mode="json"),
+            "submaps": cfg.submaps.model_dump(mode="json"),
+            "objects": cfg.objects.model_dump(mode="json"),
+            "training_stride_m": cfg.training.submap_stride_m,
+        }
+    )
 
 
 def build_sequence_cache(
@@ -134,9 +123,10 @@ def build_sequence_cache(
 
     seq_dir, cache_dir = Path(seq_dir), Path(cache_dir)
     cfg = resolve_deskew(cfg, kitti_scans_compensated(seq_dir))
-    fingerprint = cache_fingerprint(seq_dir, cfg)
-    if index_fingerprint(cache_dir) == fingerprint:
-        return read_index(cache_dir)
+    key = cache_fingerprint(seq_dir, cfg)
+    index = load_arrays(cache_dir / INDEX_FILE, key, _INDEX_ARRAYS)
+    if index is not None:
+        return _sequence(cache_dir, index)
     sequence = KittiSequence(seq_dir, **cfg.input.reader_options())
     if sequence.gt_poses is None:
         raise InputError(
@@ -167,12 +157,11 @@ def build_sequence_cache(
         files.append(str(objects.path(submap.id).relative_to(cache_dir)))
     if not ids:
         raise InputError(seq_dir, "the sequence is too short to build a single submap")
-    return write_index(cache_dir, sequence.name, ids, poses, times, files, fingerprint)
+    return write_index(cache_dir, sequence.name, ids, poses, times, files, key)
 
 
 def cache_folder(cache_root: str | Path, seq_dir: str | Path) -> Path:
     """A cache folder of its own for each sequence folder (KITTI sequences of different roots share
     names such as ``00``)."""
     seq_dir = Path(seq_dir).resolve()
-    digest = hashlib.sha256(str(seq_dir).encode()).hexdigest()[:8]
-    return Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{digest}"
+    return Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{fingerprint(str(seq_dir), 8)}"

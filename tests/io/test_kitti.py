@@ -7,9 +7,9 @@ import warnings
 import numpy as np
 import pytest
 
-from regrace_slam.errors import InputError
+from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.io.folder import FolderSequence, open_sequence
-from regrace_slam.io.kitti import InputWarning, KittiSequence, camera_poses_from_velo, read_calib
+from regrace_slam.io.kitti import KittiSequence, camera_poses_from_velo, read_calib
 from tests.conftest import make_kitti_sequence, write_synthetic_sequence
 
 
@@ -115,14 +115,16 @@ def test_fewer_poses_than_scans(seq):
     assert "poses.txt" in msg and "2 poses for 3 scans" in msg
 
 
-def test_non_finite_points_are_dropped_with_a_warning(seq):
+def test_non_finite_and_far_points_are_dropped_with_a_warning(seq):
     pts = np.fromfile(seq / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
     pts[5, 0] = np.nan
     pts[9, 2] = np.inf
+    pts[11, :3] = 1e9  # a corrupt value: it would stretch every voxel grid over the float range
     pts.tofile(seq / "velodyne" / "000000.bin")
-    with pytest.warns(InputWarning, match="dropped 2 points"):
+    with pytest.warns(InputWarning, match="000000.bin: dropped points, 2 with NaN .* 1 farther than"):
         f = KittiSequence(seq).frame(0)
-    assert f.points.shape == (1998, 3) and f.semantic.shape == (1998,) and np.isfinite(f.points).all()
+    assert f.points.shape == (1997, 3) and f.semantic.shape == (1997,)
+    assert np.abs(f.points).max() < 1000.0
 
 
 def test_empty_scan(seq):

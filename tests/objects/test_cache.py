@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from regrace_slam.config import ObjectConfig
-from regrace_slam.errors import InputError
+from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.objects.cache import ObjectCache, load_objects, save_objects
 
 
@@ -53,11 +53,11 @@ def test_bad_files_are_one_clear_error(tmp_path, street_objects):
     assert "missing.npz" in str(err.value)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip file")
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="damaged"):
         load_objects(junk)
     other = tmp_path / "other.npz"
     np.savez_compressed(other, x=np.zeros(3))
-    with pytest.raises(InputError, match="missing"):
+    with pytest.raises(InputError, match="no store_version"):
         load_objects(other)
     bad = tmp_path / "bad.npz"
     save_objects(bad, street_objects)
@@ -85,7 +85,8 @@ def test_cache_computes_once_and_respects_the_configuration(tmp_path, street, st
     other = ObjectCache(tmp_path, ObjectConfig(min_voxels=500))
     assert other.load(street.submap.id) is None
     assert ObjectCache(tmp_path, cfg, mode="labelfree").load(street.submap.id) is None
-    # A damaged file is recomputed.
+    # A damaged file is recomputed, with a warning naming it.
     cache.path(street.submap.id).write_bytes(b"garbage")
-    cache.get(street.submap.id, compute)
+    with pytest.warns(InputWarning, match="000007.npz: damaged .* recomputing"):
+        cache.get(street.submap.id, compute)
     assert len(calls) == 2
