@@ -199,7 +199,8 @@ def register(app: typer.Typer) -> None:
             trainer.fit(resume=resume, on_batch=on_batch, on_epoch=on_epoch)
             bar.update(epoch_task, completed=trainer.epoch)
 
-        final = trainer.history[-1]["validation"] if trainer.history else None
+        best = trainer.best_epoch or len(trainer.history)
+        final = trainer.history[best - 1]["validation"] if trainer.history else None
         metadata = {
             "command": command,
             "git_revision": revision,
@@ -212,6 +213,8 @@ def register(app: typer.Typer) -> None:
             "scale_c": trainer.scale,
             "epochs": cfg.training.epochs,
             "refine_epochs": cfg.training.refine_epochs,
+            "exported_epoch": trainer.best_epoch,
+            "exported_epoch_rule": "the epoch with the best validation Recall@1",
             "training_seconds": round(trainer.seconds, 1),
             "wall_seconds_this_run": round(time.perf_counter() - start, 1),
             "device": str(device),

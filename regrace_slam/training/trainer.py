@@ -65,6 +65,10 @@ class Trainer:
         self.history: list[dict] = []
         self.seconds = 0.0
         self.untrained: dict | None = None
+        # The epoch the exported network comes from: the one with the best validation Recall@1.
+        self.best_epoch: int | None = None
+        self._best_recall = -1.0
+        self._best_state: dict | None = None
         self._positives = train.positives(self.tc.positive_m, self.tc.positive_min_gap_s)
         self._optimizer: torch.optim.Optimizer | None = None
         self._scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
@@ -117,6 +121,9 @@ class Trainer:
             "history": self.history,
             "untrained": self.untrained,
             "seconds": self.seconds,
+            "best_epoch": self.best_epoch,
+            "best_recall": self._best_recall,
+            "best_state": self._best_state,
             "model_config": self.cfg.model.model_dump(mode="json"),
             "training_config": self.tc.model_dump(mode="json"),
         }
@@ -141,6 +148,8 @@ class Trainer:
         self.epoch, self.scale = int(state["epoch"]), state["scale"]
         self.history, self.untrained = list(state["history"]), state["untrained"]
         self.seconds = float(state["seconds"])
+        self.best_epoch, self._best_state = state.get("best_epoch"), state.get("best_state")
+        self._best_recall = float(state.get("best_recall", -1.0))
         if state["stage"] is not None:
             self._set_stage(state["stage"])
             self._optimizer.load_state_dict(state["optimizer"])
@@ -214,6 +223,10 @@ class Trainer:
         train_seconds = time.perf_counter() - start
         val = self.validate()
         self.epoch += 1
+        recall = (val or {}).get("recall@1")
+        if val is None or (recall is not None and np.isfinite(recall) and recall > self._best_recall):
+            self.best_epoch, self._best_recall = self.epoch, float(recall or 0.0)
+            self._best_state = {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}
         self.seconds += time.perf_counter() - start
         log = {
             "epoch": self.epoch,
@@ -250,9 +263,14 @@ class Trainer:
         return self.history
 
     def export(self, path: str | Path | None = None, metadata: dict | None = None) -> Path:
-        """Inference weights (network + scale + model config; no head, no optimizer)."""
+        """Inference weights (network + scale + model config; no head, no optimizer) of the epoch with
+        the best validation Recall@1 (``best_epoch``; the last epoch without validation)."""
         path = Path(path) if path else self.out_dir / WEIGHTS_FILE
-        save_weights(path, self.net, self.scale, metadata)
+        net = self.net
+        if self._best_state is not None:
+            net = RegraceNet(self.cfg.model)
+            net.load_state_dict(self._best_state)
+        save_weights(path, net, self.scale, metadata)
         return path
 
 
