@@ -129,9 +129,7 @@ def place_recognition(
             table.add_row(
                 name,
                 f"{d:g} m",
-                f"{m.recall_at_1:.3f}",
-                f"{m.recall_at_5:.3f}",
-                f"{m.f1_max:.3f}",
+                *("n/a" if v is None else f"{v:.3f}" for v in (m.recall_at_1, m.recall_at_5, m.f1_max)),
                 str(m.counts["revisit_queries"]),
             )
     console.print(table)
@@ -165,7 +163,7 @@ def registration(
         {
             "max_pair_distance_m": 20.0,
             "min_time_gap_s": cfg.loops.time_exclusion_s if min_gap_s is None else min_gap_s,
-            "accepted_rate": float(run.accepted.mean()) if len(run.accepted) else 0.0,
+            "accepted_rate": float(run.accepted.mean()) if len(run.accepted) else None,
             "registration_ms_per_pair": run.registration_ms,
             "by_distance": {
                 "bin_centre_m": centres.tolist(),
@@ -182,10 +180,13 @@ def registration(
         title=f"{Path(sequence.root).name}: {len(run.pairs)} pairs",
     )
     m = run.metrics
-    console.print(
-        f"registration: {m.successes}/{m.pairs} pairs succeed ({100 * m.success_rate:.1f} %), "
-        f"RTE {m.rte_cm:.2f} cm, RRE {m.rre_deg:.3f} deg over successes"
-    )
+    if m.pairs == 0:
+        console.print("registration: no pair of submaps within 20 m and the time gap: n/a")
+    else:
+        console.print(
+            f"registration: {m.successes}/{m.pairs} pairs succeed ({100 * m.success_rate:.1f} %), "
+            f"RTE {m.rte_cm:.2f} cm, RRE {m.rre_deg:.3f} deg over successes"
+        )
     console.print(f"wrote {out / 'registration.json'} and {out / 'registration_success.png'}")
     return result
 

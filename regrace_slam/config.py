@@ -136,7 +136,7 @@ class TrainingConfig(Section):
     refine_epochs: int = Field(0, ge=0)
     batch_pairs: int = Field(8, ge=2, description="(query, random positive) pairs per batch")
     triplet_swap: bool = True
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     rotation_augmentation: bool = True
     submap_stride_m: float = Field(
         2.0, gt=0, description="training submaps start this often, so every submap has positives"
@@ -179,7 +179,7 @@ class LoopConfig(Section):
         description="of the candidates scoring at least this fraction of the best score, the one the "
         "model places nearest wins; 1: the highest score alone (the reference's rule)",
     )
-    seed: int = 0
+    seed: int = Field(0, ge=0)
 
     @property
     def revisit_threshold(self) -> float:
@@ -315,7 +315,7 @@ class BackendConfig(Section):
 class SimulationConfig(Section):
     """Simulated KITTI-format sequences: a procedural city and an HDL-64E (DESIGN.md section 8)."""
 
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     route: str = Field("town", description="preset route: tiny, town, revisits, kitti-like")
     sequence: str = Field("00", pattern=r"^[A-Za-z0-9_.-]+$",
                           description="a folder name (letters, digits, '_', '-', '.'), not a path")

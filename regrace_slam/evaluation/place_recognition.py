@@ -22,9 +22,9 @@ from regrace_slam.plots import save_figure
 @dataclass
 class PlaceRecognitionMetrics:
     d_tp: float
-    recall_at_1: float
-    recall_at_5: float
-    f1_max: float
+    recall_at_1: float | None  # None (n/a) without revisit queries: nothing to recall
+    recall_at_5: float | None
+    f1_max: float | None
     threshold: float  # in the variant's own units (descriptor distance, or consistency score)
     precision: float  # at F1max
     recall: float  # at F1max
@@ -37,6 +37,10 @@ class PlaceRecognitionMetrics:
         out.pop("curve_precision")
         out.pop("curve_recall")
         return out
+
+
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
 
 
 def revisit_exists(
@@ -99,8 +103,8 @@ def evaluate_place_recognition(
     )
     hit = cand_dist <= d_tp
     n_rev = int(has_revisit.sum())
-    r1 = float(hit[has_revisit, 0].mean()) if n_rev else 0.0
-    r5 = float(hit[has_revisit, :5].any(axis=1).mean()) if n_rev else 0.0
+    r1 = float(hit[has_revisit, 0].mean()) if n_rev else None
+    r5 = float(hit[has_revisit, :5].any(axis=1).mean()) if n_rev else None
 
     tp_if_pos = hit[:, 0]
     fp_if_pos = cand_dist[:, 0] > d_fp
@@ -142,7 +146,7 @@ def evaluate_place_recognition(
             "true_negatives": n_q - n_rev,
             "not_counted": 0,
         }
-        f1_max, p_best, r_best, threshold = 0.0, 0.0, 0.0, float("nan")
+        f1_max, p_best, r_best, threshold = (0.0 if n_rev else None), 0.0, 0.0, float("nan")
     counts = {"queries": n_q, "revisit_queries": n_rev, **counts}
     return PlaceRecognitionMetrics(d_tp, r1, r5, f1_max, threshold, p_best, r_best, counts, precision, recall)
 
@@ -158,7 +162,7 @@ def plot_precision_recall(
 
     fig, ax = plt.subplots(figsize=(5.5, 4.5), dpi=120)
     for label, m in curves.items():
-        (line,) = ax.plot(m.curve_recall, m.curve_precision, label=f"{label} (F1max {m.f1_max:.3f})")
+        (line,) = ax.plot(m.curve_recall, m.curve_precision, label=f"{label} (F1max {_fmt(m.f1_max)})")
         ax.plot([m.recall], [m.precision], "o", color=line.get_color())
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")

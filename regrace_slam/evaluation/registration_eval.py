@@ -16,9 +16,9 @@ from regrace_slam.plots import save_figure
 class RegistrationMetrics:
     pairs: int
     successes: int
-    success_rate: float
-    rte_cm: float  # mean over successes
-    rre_deg: float  # mean over successes
+    success_rate: float | None  # None (n/a) without pairs
+    rte_cm: float  # mean over successes (NaN without)
+    rre_deg: float  # mean over successes (NaN without)
     max_rte_m: float
     max_rre_deg: float
 
@@ -46,7 +46,7 @@ def summarize_registration(
     return RegistrationMetrics(
         pairs=n,
         successes=k,
-        success_rate=k / n if n else 0.0,
+        success_rate=k / n if n else None,
         rte_cm=float(100.0 * rte_m[ok].mean()) if k else float("nan"),
         rre_deg=float(rre_deg[ok].mean()) if k else float("nan"),
         max_rte_m=max_rte_m,

@@ -28,7 +28,21 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
         raise InputError(path, "non-finite pose value")
     poses = np.tile(np.eye(4), (values.shape[0], 1, 1))
     poses[:, :3, :4] = values.reshape(-1, 3, 4)
+    _check_rotations(path, poses)
     return poses
+
+
+def _check_rotations(path: Path, poses: np.ndarray) -> None:
+    """Every rotation block a rotation (to 1e-4, past the 7 digits KITTI's files hold), or one error
+    naming the first line that is not."""
+    R = poses[:, :3, :3]
+    orthogonality = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    bad = (orthogonality > 1e-4) | (np.linalg.det(R) < 0)
+    if np.any(bad):
+        line = int(np.flatnonzero(bad)[0]) + 1
+        raise InputError(
+            path, f"line {line}: the rotation block is not a rotation (not orthonormal with det +1)"
+        )
 
 
 def write_kitti_poses(path: str | Path, poses: np.ndarray) -> None:
@@ -48,6 +62,10 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(path, f"expected 8 numbers per line, found {values.shape[1]}")
     if not np.all(np.isfinite(values)):
         raise InputError(path, "non-finite pose value")
+    norms = np.linalg.norm(values[:, 4:8], axis=1)
+    if np.any(norms < 1e-6):
+        line = int(np.flatnonzero(norms < 1e-6)[0]) + 1
+        raise InputError(path, f"pose {line}: the orientation quaternion is zero")
     poses = np.tile(np.eye(4), (values.shape[0], 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(values[:, 4:8]).as_matrix()
     poses[:, :3, 3] = values[:, 1:4]
@@ -77,7 +95,7 @@ def read_odometry(
     (any odometry a user has, in KITTI or TUM format, LiDAR or KITTI camera frame).
 
     The file is checked as a whole so that a bad one fails before any work: finite values (by the
-    format's reader), one pose per scan, rotation blocks that are rotations; a camera-frame file
+    format's reader, rotation blocks that are rotations), one pose per scan; a camera-frame file
     needs the sequence's calibration (``calib``: velodyne -> camera)."""
     from regrace_slam.io.kitti import velo_poses_from_camera
 
@@ -91,14 +109,6 @@ def read_odometry(
     poses = read_kitti_poses(path) if fmt == "kitti" else read_tum_poses(path)[1]
     if poses.shape[0] != n_scans:
         raise InputError(path, f"{poses.shape[0]} poses for a sequence of {n_scans} scans (one per scan)")
-    R = poses[:, :3, :3]
-    orthogonality = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
-    bad = (orthogonality > 1e-4) | (np.linalg.det(R) < 0)
-    if np.any(bad):
-        line = int(np.flatnonzero(bad)[0]) + 1
-        raise InputError(
-            path, f"line {line}: the rotation block is not a rotation (not orthonormal with det +1)"
-        )
     if frame == "camera":
         if calib is None:
             raise InputError(

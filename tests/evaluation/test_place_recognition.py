@@ -84,3 +84,12 @@ def test_bad_input_and_plot(tmp_path):
     plot_precision_recall({"consistency": m}, out, title="fabricated")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert list(tmp_path.iterdir()) == [out]  # no temporary file left behind
+
+
+def test_without_revisit_queries_recall_and_f1max_are_not_available():
+    # Only the queries at x=60 and x=200, which have no revisit within 3 m.
+    m = evaluate_place_recognition(
+        POSITIONS, TIMES, QUERIES[[2, 3]], RANKED[[2, 3]], CONSISTENCY[[2, 3]], higher_is_better=True
+    )
+    assert m.counts["revisit_queries"] == 0 and m.counts["queries"] == 2
+    assert m.recall_at_1 is None and m.recall_at_5 is None and m.f1_max is None

@@ -35,7 +35,7 @@ def test_relative_errors_and_success_summary():
     assert (m.pairs, m.successes, m.success_rate) == (4, 2, 0.5)
     assert m.rte_cm == pytest.approx(10.0) and m.rre_deg == pytest.approx(0.2)
     empty = summarize_registration(np.zeros(0), np.zeros(0))
-    assert empty.success_rate == 0.0 and np.isnan(empty.rte_cm)
+    assert empty.success_rate is None and np.isnan(empty.rte_cm)  # no pairs: n/a, not 0 %
 
 
 def test_pairs_within_and_time_gap():
