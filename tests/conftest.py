@@ -56,6 +56,31 @@ def make_kitti_sequence(root: Path, frames: list[int], kitti: Path) -> Path:
     return seq
 
 
+@pytest.fixture(scope="session")
+def simulated_dir(tmp_path_factory) -> Path:
+    """The first 40 scans (about 30 m) of the simulator's 'tiny' preset: real-sized scans with
+    labels, calibration, times and ground truth, for the tests that need no real KITTI data."""
+    from regrace_slam.config import SimulationConfig
+    from regrace_slam.simulation.generate import simulate
+
+    root = tmp_path_factory.mktemp("simulated")
+    simulate(root, SimulationConfig(seed=3, route="tiny", plot=False), route="tiny", max_scans=40)
+    return root / "sequences" / "00"
+
+
+def simulated_sequence(root: Path, frames: list[int], simulated: Path) -> Path:
+    """A KITTI-layout sequence ``root/sequences/00`` of some scans of ``simulated_dir`` (symlinked),
+    its calibration, times and poses: the simulated counterpart of ``make_kitti_sequence``."""
+    seq = root / "sequences" / "00"
+    for sub, suffix in (("velodyne", ".bin"), ("labels", ".label")):
+        (seq / sub).mkdir(parents=True)
+        for f in frames:
+            (seq / sub / f"{f:06d}{suffix}").symlink_to(simulated / sub / f"{f:06d}{suffix}")
+    for name in ("calib.txt", "times.txt", "poses.txt", "world.json"):
+        (seq / name).symlink_to(simulated / name)
+    return seq
+
+
 def write_synthetic_sequence(
     seq: Path, n_scans: int = 3, n_points: int = 2000, with_labels: bool = True, seed: int = 0
 ) -> Path:

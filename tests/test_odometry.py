@@ -1,4 +1,5 @@
-"""KISS-ICP odometry on real KITTI scans, and its on-disk cache."""
+"""KISS-ICP odometry on real KITTI scans (where ../shared/data has them) and simulated ones, and its
+on-disk cache."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from regrace_slam.config import OdometryConfig
 from regrace_slam.geometry import rotation_angle_deg, snap_pose
 from regrace_slam.io.kitti import KittiSequence
 from regrace_slam.odometry import KissOdometry, OdometryCache, odometry_fingerprint, run_odometry
-from tests.conftest import make_kitti_sequence
+from tests.conftest import make_kitti_sequence, simulated_sequence
 
 
 def _rotation_deg(T: np.ndarray) -> float:
@@ -29,8 +30,8 @@ def test_relative_motion_matches_ground_truth(tmp_path, kitti_dir, kitti00_velo_
     assert _rotation_deg(error) < 0.2
 
 
-def test_cache_is_reused_and_invalidated(tmp_path, kitti_dir):
-    seq = KittiSequence(make_kitti_sequence(tmp_path / "data", [0, 1, 2], kitti_dir))
+def test_cache_is_reused_and_invalidated(tmp_path, simulated_dir):
+    seq = KittiSequence(simulated_sequence(tmp_path / "data", [0, 1, 2], simulated_dir))
     cfg = OdometryConfig()
     first = run_odometry(seq, cfg, cache_dir=tmp_path / "run")
     assert first.shape == (3, 4, 4)
@@ -46,8 +47,8 @@ def test_cache_is_reused_and_invalidated(tmp_path, kitti_dir):
     assert np.abs(other[:, 0, 3] - poisoned[:, 0, 3]).max() > 50
 
 
-def test_resumes_from_a_cached_prefix(tmp_path, kitti_dir):
-    seq = KittiSequence(make_kitti_sequence(tmp_path / "data", [0, 1, 2, 3, 4, 5], kitti_dir))
+def test_resumes_from_a_cached_prefix(tmp_path, simulated_dir):
+    seq = KittiSequence(simulated_sequence(tmp_path / "data", [0, 1, 2, 3, 4, 5], simulated_dir))
     cfg = OdometryConfig()
     full = run_odometry(seq, cfg)
     cache = OdometryCache(tmp_path / "run", odometry_fingerprint(cfg, seq, 6))
@@ -72,10 +73,14 @@ def _three_runs(scan_dir, overrides: dict) -> list[np.ndarray]:
         return [pool.apply(_odometry_in_fresh_process, (str(scan_dir), overrides)) for _ in range(3)]
 
 
-def test_default_odometry_is_bit_reproducible(tmp_path, kitti_dir):
+@pytest.mark.parametrize("source", ["simulated", "real"])
+def test_default_odometry_is_bit_reproducible(tmp_path, simulated_dir, request, source):
     """Downstream voxel and cluster boundaries amplify differences in the last bits of a pose, so the
     default configuration, with KISS-ICP's thread pool, must give exactly the same poses every run."""
-    scans = make_kitti_sequence(tmp_path, [0, 1, 2, 3, 4, 5], kitti_dir)
+    if source == "real":
+        scans = make_kitti_sequence(tmp_path, [0, 1, 2, 3, 4, 5], request.getfixturevalue("kitti_dir"))
+    else:
+        scans = simulated_sequence(tmp_path, [0, 1, 2, 3, 4, 5], simulated_dir)
     runs = _three_runs(scans, {})
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
@@ -98,10 +103,10 @@ def test_snapped_pose_stays_within_its_grid():
         np.testing.assert_array_equal(snap_pose(nudged, 1e-5, 1e-7)[:3, 3], snapped[:3, 3])
 
 
-def test_preparing_in_another_process_changes_nothing(tmp_path, kitti_dir):
+def test_preparing_in_another_process_changes_nothing(tmp_path, simulated_dir):
     """The pipeline's reader process runs ``prepare`` on one thread ahead of the registration: the
     poses must be exactly those of ``register``, deskewing (which uses the motion so far) included."""
-    seq = KittiSequence(make_kitti_sequence(tmp_path, [0, 1, 2, 3], kitti_dir))
+    seq = KittiSequence(simulated_sequence(tmp_path, [0, 1, 2, 3], simulated_dir))
     for deskew in (False, True):
         cfg = OdometryConfig(deskew=deskew)
         whole = KissOdometry(cfg)

@@ -110,12 +110,14 @@ def test_run_writes_every_output(run_dir):
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["submaps"]["deskew"] is True
 
 
-def test_same_inputs_give_the_same_trajectory(run_dir, tiny, weights, tmp_path):
+def test_same_inputs_give_bit_identical_outputs(run_dir, tiny, weights, tmp_path):
+    """The README's promise: a second run of the same inputs writes the same bytes, on a sequence
+    that closes a loop (so detection, registration and the back-end are all in it)."""
     res = _cli("run", str(tiny), "--out", str(tmp_path), "--weights", str(weights), "--no-map", timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    a = np.loadtxt(run_dir / "poses_slam.txt")
-    b = np.loadtxt(tmp_path / "poses_slam.txt")
-    assert np.abs(a - b).max() < 1e-6
+    assert json.loads((run_dir / "metrics.json").read_text())["loops"]["accepted"] >= 1
+    for name in ("poses_odometry.txt", "poses_slam.txt", "poses_slam.tum", "loops.csv", "graph.g2o"):
+        assert (run_dir / name).read_bytes() == (tmp_path / name).read_bytes(), name
 
 
 def _start_run(tiny: Path, weights: Path, out: Path, *extra: str) -> subprocess.Popen:
