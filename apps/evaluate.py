@@ -66,7 +66,7 @@ def _prepare(
             sequence_dir,
             "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt) and calib.txt",
         )
-    describer = Describer(load_model(cfg.model))
+    describer = Describer(load_model(cfg.model), object_features=cfg.loops.object_features)
     task = progress.add_task("submaps", total=len(sequence))
     from regrace_slam.runtime import limited_threads, reuse_freed_memory
 

@@ -59,7 +59,7 @@ def stage_times(seq_dir: str, n: int) -> None:
     with limited_threads(1):
         odom = KissOdometry(cfg.odometry)
         builder = SubmapBuilder(cfg.submaps)
-        describer = Describer(load_model(cfg.model))
+        describer = Describer(load_model(cfg.model), object_features=cfg.loops.object_features)
         pending = []
         for i in range(n):
             t = time.perf_counter()

@@ -157,6 +157,11 @@ class LoopConfig(Section):
         description="object matches: each object's match_k nearest of its class both ways (nearest), "
         "or the reference's mutual nearest neighbours, found by random RANSAC samples (mutual)",
     )
+    object_features: Literal["riconv", "node"] = Field(
+        "riconv",
+        description="features objects are matched on: riconv, each object's RIConv++ encoding (the "
+        "paper's), or node, the post-EGNN node-head outputs that the global descriptor pools",
+    )
     match_k: int = Field(2, ge=1, description="neighbours per object for matching: nearest")
     max_edges: int = Field(16, ge=1, description="nearest: best-supported compatible pairs made triangles")
     max_triangles: int = Field(32, ge=1, description="nearest: best-supported triangles solved per candidate")

@@ -90,7 +90,7 @@ class SlamPipeline:
         self.progress = progress
         self.on_submap = on_submap  # sees every submap's objects and descriptor (the drift sweep keeps them)
         self.model = load_model(self.cfg.model)
-        self.describer = Describer(self.model)
+        self.describer = Describer(self.model, object_features=self.cfg.loops.object_features)
 
     # -- stages -------------------------------------------------------------------------------------
     def _objects(self, submap, labelled: bool) -> SubmapObjects:

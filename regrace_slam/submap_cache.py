@@ -20,6 +20,7 @@ def submap_fingerprint(cfg: Config, odometry_fingerprint: str, labelled: bool, m
             "submaps": cfg.submaps.model_dump(mode="json"),
             "objects": cfg.objects.model_dump(mode="json"),
             "model": cfg.model.model_dump(mode="json"),
+            "object_features": cfg.loops.object_features,
             "weights": model_metadata,
             "labelled": labelled,
         }

@@ -110,14 +110,20 @@ def test_run_writes_every_output(run_dir):
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["submaps"]["deskew"] is True
 
 
-def test_same_inputs_give_bit_identical_outputs(run_dir, tiny, weights, tmp_path):
-    """The README's promise: a second run of the same inputs writes the same bytes, on a sequence
-    that closes a loop (so detection, registration and the back-end are all in it)."""
-    res = _cli("run", str(tiny), "--out", str(tmp_path), "--weights", str(weights), "--no-map", timeout=900)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert json.loads((run_dir / "metrics.json").read_text())["loops"]["accepted"] >= 1
+def test_same_inputs_give_bit_identical_outputs(tiny, weights, tmp_path):
+    """The README's promise: a second run of the same inputs writes the same bytes, on a run that
+    closes loops (so detection, registration and the back-end are all in it). The tiny route comes
+    back after some 20 s: a 10 s time exclusion lets it close its loop."""
+    config = tmp_path / "loops.yaml"
+    config.write_text(yaml.safe_dump({"loops": {"time_exclusion_s": 10.0}}))
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        res = _cli("run", str(tiny), "--out", str(out), "--weights", str(weights), "--config", str(config),
+                   "--no-map", timeout=900)
+        assert res.returncode == 0, res.stderr[-3000:]
+    assert json.loads((outs[0] / "metrics.json").read_text())["loops"]["accepted"] >= 1
     for name in ("poses_odometry.txt", "poses_slam.txt", "poses_slam.tum", "loops.csv", "graph.g2o"):
-        assert (run_dir / name).read_bytes() == (tmp_path / name).read_bytes(), name
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
 
 
 def _start_run(tiny: Path, weights: Path, out: Path, *extra: str) -> subprocess.Popen:

@@ -67,19 +67,24 @@ class RegraceNet(nn.Module):
         """RIConv++ features (M, 128) of every object in the batch."""
         return self.encoder(batch.points, batch.normals)
 
-    def forward(self, batch: ObjectBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, batch: ObjectBatch, encoded: bool = False):
+        """(global descriptors (S, D), node-head features (M, D)), and with ``encoded`` also the
+        RIConv++ features (M, C) the graph network started from: the paper matches objects on those."""
         m = batch.num_objects
         if m == 0:
             z = batch.centres.new_zeros(batch.num_submaps, self.cfg.descriptor_dim)
-            return z, batch.centres.new_zeros(0, self.cfg.descriptor_dim)
-        h = self.node_embed(self.object_features(batch))
+            empty = (z, batch.centres.new_zeros(0, self.cfg.descriptor_dim))
+            return (*empty, batch.centres.new_zeros(0, self.encoder.out_channels)) if encoded else empty
+        local = self.object_features(batch)
+        h = self.node_embed(local)
         edges = knn_edges(batch.centres, batch.submap_index, batch.num_submaps, self.cfg.graph_k)
         pos = batch.centres
         edge_attr = self.edge_embed((pos[edges[0]] - pos[edges[1]]).norm(dim=-1, keepdim=True))
         for layer, norm in zip(self.egnn, self.egnn_norms, strict=True):
             h = norm(layer(h, pos, edges, edge_attr))
         nodes = self.node_head(h)
-        return self.pool(nodes, batch.submap_index, batch.num_submaps), nodes
+        pooled = self.pool(nodes, batch.submap_index, batch.num_submaps)
+        return (pooled, nodes, local) if encoded else (pooled, nodes)
 
 
 class SimilarityHead(nn.Module):

@@ -98,6 +98,20 @@ def test_describe_keeps_object_order_and_mode(trained_like, street):
     for d, s in zip(out, street.objects[:4], strict=True):
         assert d.submap_id == s.submap_id
         assert d.global_descriptor.shape == (256,) and d.global_descriptor.dtype == np.float32
-        assert d.object_features.shape == (len(s), 256)
+        assert d.object_features.shape == (len(s), 128)  # RIConv++ features, the paper's
     single = describe([street.objects[2]], trained_like, 5.0)[0]
     np.testing.assert_allclose(single.object_features, out[2].object_features, rtol=1e-4, atol=1e-5)
+
+
+def test_riconv_features_depend_on_the_object_alone_and_node_features_on_its_neighbours(trained_like, street):
+    """The paper matches objects on RIConv++ features: the same object gives the same ones whatever
+    else the submap holds; the post-EGNN node features (selectable for comparison) do not."""
+    full = street.objects[2]
+    keep = np.arange(len(full)) % 2 == 0
+    half = type(full)(**{**full.__dict__, **{k: getattr(full, k)[keep] for k in
+                                              ("centres", "points", "normals", "labels", "voxel_counts")}})
+    for features, same in (("riconv", True), ("node", False)):
+        a = describe([full], trained_like, 5.0, object_features=features)[0].object_features[keep]
+        b = describe([half], trained_like, 5.0, object_features=features)[0].object_features
+        assert np.allclose(a, b, rtol=1e-4, atol=1e-5) == same, features
+    assert describe([full], trained_like, 5.0, object_features="node")[0].object_features.shape[1] == 256
