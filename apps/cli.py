@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib
+import logging
 import signal
 import sys
 import warnings
@@ -23,8 +24,16 @@ app = typer.Typer(
 
 
 @app.callback()
-def _root() -> None:
+def _root(
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="say why caches are (not) reused, and more"),
+) -> None:
     """LiDAR SLAM with REGRACE loop closures on KITTI-format sequences."""
+    if verbose:
+        from rich.logging import RichHandler
+
+        handler = RichHandler(console=err_console, show_time=False, show_path=False)
+        logging.getLogger("regrace_slam").addHandler(handler)
+        logging.getLogger("regrace_slam").setLevel(logging.INFO)
 
 
 COMMAND_MODULES = (

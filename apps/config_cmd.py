@@ -18,6 +18,6 @@ def register(app: typer.Typer) -> None:
         ),
     ) -> None:
         """Print the configuration tree as YAML (redirect it to a file to edit it)."""
-        from apps.run import preset_config
+        from regrace_slam.model.presets import preset_config
 
         typer.echo(dump_config(load_config(file, base=preset_config(preset))), nl=False)

@@ -63,21 +63,10 @@ def metrics_table(metrics: dict) -> Table:
     return table
 
 
-def preset_config(preset: str):
-    """The configuration a preset starts from: ``cpu`` (sized for a few CPU cores) or ``reference``."""
-    from regrace_slam.config import Config
-    from regrace_slam.model.presets import cpu_config
-
-    if preset == "cpu":
-        return cpu_config(Config())
-    if preset == "reference":
-        return Config()
-    raise InputError(None, f"--preset must be cpu or reference, not {preset!r}")
-
-
 def configured(config_file: Path | None, weights: Path | None, preset: str = "cpu"):
     """The configuration a command runs with: the preset, the file's values over it, the weights."""
     from regrace_slam.config import load_config
+    from regrace_slam.model.presets import preset_config
 
     cfg = load_config(config_file, base=preset_config(preset))
     if weights is not None:

@@ -30,10 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_pipeline import cpu_ticks  # noqa: E402
 
-from apps.run import preset_config  # noqa: E402
 from regrace_slam.config import resolve_deskew  # noqa: E402
 from regrace_slam.geometry import snap_pose  # noqa: E402
 from regrace_slam.io.folder import open_sequence  # noqa: E402
+from regrace_slam.model.presets import preset_config  # noqa: E402
 from regrace_slam.odometry import KissOdometry  # noqa: E402
 
 

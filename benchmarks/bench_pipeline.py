@@ -21,10 +21,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from apps.run import preset_config  # noqa: E402
 from regrace_slam.config import resolve_deskew  # noqa: E402
 from regrace_slam.io.folder import open_sequence  # noqa: E402
 from regrace_slam.model.describe import Describer  # noqa: E402
+from regrace_slam.model.presets import preset_config  # noqa: E402
 from regrace_slam.model.weights import load_model  # noqa: E402
 from regrace_slam.objects.extractor import extract_objects, extract_objects_labelfree  # noqa: E402
 from regrace_slam.odometry import KissOdometry  # noqa: E402

@@ -441,5 +441,27 @@ def resolve_deskew(cfg: Config, motion_compensated: bool | None) -> Config:
     return cfg.model_copy(update=decided)
 
 
-def dump_config(cfg: Config) -> str:
-    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+def dump_config(cfg: Config, comments: bool = True) -> str:
+    """``cfg`` as YAML that loads back to the same configuration; with ``comments`` every section
+    is headed by its docstring and every setting by its description, so a dumped file documents
+    itself."""
+    if not comments:
+        return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+    lines: list[str] = []
+    for name in type(cfg).model_fields:
+        section = getattr(cfg, name)
+        doc = " ".join((type(section).__doc__ or "").split())
+        lines += [f"# {chunk}" for chunk in _wrap(doc)] + [f"{name}:"]
+        fields = type(section).model_fields
+        for line in yaml.safe_dump(section.model_dump(mode="json"), sort_keys=False).splitlines():
+            key = line.split(":", 1)[0]
+            if not line.startswith((" ", "-")) and key in fields:
+                lines += [f"  # {chunk}" for chunk in _wrap(fields[key].description or "", 96)]
+            lines.append(f"  {line}")
+    return "\n".join(lines) + "\n"
+
+
+def _wrap(text: str, width: int = 98) -> list[str]:
+    import textwrap
+
+    return textwrap.wrap(text, width) if text else []

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import warnings
 import zipfile
 from pathlib import Path
@@ -21,6 +22,7 @@ from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.io.atomic import atomic_open
 
 STORE_VERSION = 1
+log = logging.getLogger(__name__)
 _META = ("store_version", "fingerprint")
 
 
@@ -70,10 +72,15 @@ def load_arrays(path: str | Path, key: str, required: tuple[str, ...] = ()) -> d
     stale or damaged (damage gets a warning: the entry is recomputed)."""
     path = Path(path)
     if not path.is_file():
+        log.debug("%s: not cached yet", path)
         return None
     try:
         stored, data = read_arrays(path, required)
     except InputError as err:
         warnings.warn(f"{err.path}: {err.problem}; recomputing it", InputWarning, stacklevel=2)
         return None
-    return data if stored == key else None
+    if stored != key:
+        log.info("%s: computed from other inputs or settings (fingerprint %s, now %s): recomputing it",
+                 path, stored, key)
+        return None
+    return data

@@ -4,6 +4,9 @@ fewer points per object so that training fits a few CPU cores. Both run the same
 from __future__ import annotations
 
 from regrace_slam.config import Config
+from regrace_slam.errors import InputError
+
+PRESETS = ("cpu", "reference")
 
 CPU_POINTS_PER_OBJECT = 256
 CPU_STAGE_POINTS = [256, 128]
@@ -23,3 +26,12 @@ def cpu_config(cfg: Config) -> Config:
     training = cfg.training.model_copy(update={"batch_pairs": CPU_BATCH_PAIRS})
     objects = cfg.objects.model_copy(update={"points_per_object": CPU_OBJECT_POINTS})
     return cfg.model_copy(update={"model": model, "training": training, "objects": objects})
+
+
+def preset_config(preset: str) -> Config:
+    """The configuration a preset starts from: ``cpu`` (sized for a few CPU cores) or ``reference``."""
+    if preset == "cpu":
+        return cpu_config(Config())
+    if preset == "reference":
+        return Config()
+    raise InputError(None, f"--preset must be one of {', '.join(PRESETS)}, not {preset!r}")
