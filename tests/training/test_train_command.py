@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from apps.train import split_sequences
+from regrace_slam.training.provenance import split_sequences
 from regrace_slam.errors import InputError
 
 
@@ -50,7 +50,7 @@ def test_command_line_error_is_one_line_and_exit_code_2(tmp_path):
 
 
 def test_frame_ranges_name_the_frames_used(tmp_path):
-    from apps.train import frame_ranges
+    from regrace_slam.training.provenance import frame_ranges
 
     d = seq(tmp_path, "f")
     (d / "velodyne").mkdir()
@@ -60,7 +60,7 @@ def test_frame_ranges_name_the_frames_used(tmp_path):
 
 
 def test_provenance_names_paths_relative_to_the_training_folder(tmp_path):
-    from apps.train import provenance_command, sequence_info
+    from regrace_slam.training.provenance import provenance_command, sequence_info
 
     a, b = seq(tmp_path, "a"), seq(tmp_path, "b")
     out = tmp_path / "runs" / "t1"
