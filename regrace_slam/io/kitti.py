@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from regrace_slam.errors import InputError, InputWarning
-from regrace_slam.io.trajectory import read_kitti_poses
+from regrace_slam.io.trajectory import read_kitti_poses, read_numbers
 from regrace_slam.semantics import NUM_CLASSES, unknown_ids
 
 SCAN_PERIOD_S = 0.1  # timestamps of a sequence without times.txt: a 10 Hz sensor
@@ -73,12 +73,7 @@ def read_calib(path: str | Path) -> np.ndarray:
 def read_times(path: str | Path) -> np.ndarray:
     """Timestamps in seconds, one per line."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "timestamps file not found")
-    try:
-        times = np.loadtxt(path, dtype=np.float64, ndmin=1)
-    except ValueError as err:
-        raise InputError(path, f"malformed timestamps ({err})") from None
+    times = read_numbers(path, "timestamps", 1)
     if times.ndim != 1 or times.size == 0:
         raise InputError(path, "expected one timestamp per line")
     bad = np.flatnonzero(~np.isfinite(times))

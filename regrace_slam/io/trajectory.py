@@ -11,15 +11,21 @@ from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import atomic_open
 
 
+def read_numbers(path: str | Path, what: str, ndmin: int) -> np.ndarray:
+    """The numbers of a whitespace-separated text file (``what`` it holds names it in errors)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, f"{what} file not found")
+    try:
+        return np.loadtxt(path, dtype=np.float64, ndmin=ndmin)
+    except ValueError as err:  # also a file that is not text
+        raise InputError(path, f"malformed {what} ({err})") from None
+
+
 def read_kitti_poses(path: str | Path) -> np.ndarray:
     """(N, 4, 4) poses of a KITTI pose file."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "poses file not found")
-    try:
-        values = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as err:
-        raise InputError(path, f"malformed poses ({err})") from None
+    values = read_numbers(path, "poses", 2)
     if values.size == 0:
         raise InputError(path, "no poses in the file")
     if values.shape[1] != 12:

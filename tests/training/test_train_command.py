@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from regrace_slam.training.provenance import split_sequences
 from regrace_slam.errors import InputError
+from regrace_slam.training.provenance import split_sequences
 
 
 def seq(tmp_path: Path, name: str) -> Path:
