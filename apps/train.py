@@ -42,6 +42,12 @@ def register(app: typer.Typer) -> None:
         cache: Path = typer.Option(None, "--cache", help="object cache folder (default: OUT/cache)"),
         threads: int = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
         device: str = typer.Option("cpu", "--device", help="torch device, e.g. cuda"),
+        workers: int = typer.Option(
+            None, "--workers", min=1, help="CPUs of the local Ray that builds the caches (default: all)"
+        ),
+        address: str = typer.Option(
+            None, "--address", help="join this Ray cluster instead (every node must read the data)"
+        ),
     ) -> None:
         """Train the descriptor network with batch-hard triplet + similarity BCE; validate every epoch."""
         import torch
@@ -49,7 +55,7 @@ def register(app: typer.Typer) -> None:
         from regrace_slam.config import load_config, with_overrides
         from regrace_slam.io.atomic import output_folder
         from regrace_slam.model.presets import cpu_config as make_cpu_config
-        from regrace_slam.training.cache import build_sequence_cache, cache_folder
+        from regrace_slam.training.cache import build_caches
         from regrace_slam.training.dataset import PlaceSet
         from regrace_slam.training.provenance import (
             git_revision,
@@ -74,22 +80,16 @@ def register(app: typer.Typer) -> None:
         start = time.perf_counter()
 
         with _progress(console) as bar:
-            cached = []
-            for seq in [*train_dirs, val_dir]:
-                task = bar.add_task(f"objects {seq.name}", total=None, info="")
-                cached.append(
-                    build_sequence_cache(
-                        seq,
-                        cache_folder(cache_root, seq),
-                        cfg,
-                        lambda d, t, task=task: bar.update(task, completed=d, total=t),
-                    )
-                )
+            task = bar.add_task("objects (sequences)", total=len(train_dirs) + 1, info="")
+            cached = build_caches(
+                [*train_dirs, val_dir], cache_root, cfg, workers, address, lambda k, r: bar.advance(task)
+            )
+        prep_seconds = time.perf_counter() - start
         train_set = PlaceSet.from_cached(cached[:-1], cfg.model.points_per_object)
         val_set = PlaceSet.from_cached(cached[-1:], cfg.model.points_per_object)
         console.print(
             f"training on {len(train_set)} submaps of {len(train_dirs)} sequence(s), "
-            f"validating on {len(val_set)} submaps of {val_dir}",
+            f"validating on {len(val_set)} submaps of {val_dir} (objects ready in {prep_seconds:.0f} s)",
             highlight=False,
         )
         trainer = Trainer(cfg, train_set, val_set, out, device=device)

@@ -165,3 +165,47 @@ def cache_folder(cache_root: str | Path, seq_dir: str | Path) -> Path:
     names such as ``00``)."""
     seq_dir = Path(seq_dir).resolve()
     return Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{fingerprint(str(seq_dir), 8)}"
+
+
+def _build_one(job: tuple[Path, Path, Config]) -> CachedSequence:
+    seq_dir, cache_dir, cfg = job
+    return build_sequence_cache(seq_dir, cache_dir, cfg)
+
+
+def build_caches(
+    seq_dirs: list[Path],
+    cache_root: str | Path,
+    cfg: Config,
+    workers: int | None = None,
+    address: str | None = None,
+    on_done: Callable[[int, CachedSequence], None] | None = None,
+) -> list[CachedSequence]:
+    """The caches of several sequences, one Ray task each (``regrace_slam.fanout``): a local Ray on
+    ``workers`` cores, or the cluster at ``address``, whose nodes must all read ``seq_dirs`` and
+    ``cache_root`` at the same paths. Up-to-date caches are read back without a task."""
+    from regrace_slam.fanout import fan_out
+
+    jobs = [(Path(s), cache_folder(cache_root, s), cfg) for s in seq_dirs]
+    results: list[CachedSequence | None] = [None] * len(jobs)
+    todo = []
+    for k, (seq_dir, cache_dir, _) in enumerate(jobs):
+        key = cache_fingerprint(seq_dir, resolve_deskew(cfg, kitti_scans_compensated(seq_dir)))
+        index = load_arrays(cache_dir / INDEX_FILE, key, _INDEX_ARRAYS)
+        if index is not None:
+            results[k] = _sequence(cache_dir, index)
+            if on_done:
+                on_done(k, results[k])
+        else:
+            todo.append(k)
+    if todo:
+        built = fan_out(
+            _build_one,
+            [jobs[k] for k in todo],
+            workers=workers,
+            address=address,
+            memory_gb=3.0,  # a 20 m submap of 120k-point scans and its objects, measured ~1.2 GB
+            on_done=(lambda i, r: on_done(todo[i], r)) if on_done else None,
+        )
+        for k, r in zip(todo, built, strict=True):
+            results[k] = r
+    return results
