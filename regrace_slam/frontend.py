@@ -37,7 +37,7 @@ import numpy as np
 
 from regrace_slam.config import Config
 from regrace_slam.io.kitti import Frame
-from regrace_slam.runtime import exit_with_parent, lower_thread_priority
+from regrace_slam.runtime import become_helper, lower_thread_priority
 from regrace_slam.submaps import PendingSubmap, ScanStore, SweepMotion, WindowTracker, buffer_scan
 
 QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each for fusion): lets odometry run two windows ahead
@@ -85,7 +85,7 @@ def _reader_main(
 
     from regrace_slam.odometry import KissOdometry
 
-    exit_with_parent(parent)
+    become_helper(parent)
     try:
         lower_thread_priority(BACKGROUND_NICE)
         with threadpool_limits(limits=1):
@@ -113,7 +113,7 @@ def _frontend_main(
 
     from regrace_slam.odometry import KissOdometry, OdometryCache
 
-    exit_with_parent(parent)
+    become_helper(parent)
     try:
         with threadpool_limits(limits=1):
             odo_cache = OdometryCache(*cache_spec) if cache_spec is not None else None

@@ -125,10 +125,14 @@ class StageSeconds:
 _PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 
 
-def exit_with_parent(parent_pid: int) -> None:
-    """Make this helper process end when its parent dies, however it dies (SIGKILL, the OOM killer):
-    on Linux the kernel sends it SIGTERM then (PR_SET_PDEATHSIG); elsewhere, and for a parent that
-    died before the call, a daemon thread watches the parent's pid and ends the process."""
+def become_helper(parent_pid: int) -> None:
+    """Make this process a helper of ``parent_pid``: it leaves Ctrl-C to the parent (which stops its
+    helpers with SIGTERM), ends at once on SIGTERM (a forked helper must not run the command line's
+    handler, which unwinds a whole command), and ends when its parent dies, however it dies (SIGKILL,
+    the OOM killer): on Linux the kernel sends it SIGTERM then (PR_SET_PDEATHSIG); elsewhere, and for
+    a parent that died before the call, a daemon thread watches the parent's pid."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
