@@ -1,0 +1,135 @@
+"""KISS-ICP's scan-to-scan error on every real KITTI scan of ../shared against the same frames of the
+simulated KITTI-00 replica: how much easier the simulator is, measured where both exist.
+
+The real scans are short runs of sequence 00 (frames 0-5, 1000-1009, and the pairs 94-95, 198-199).
+Each run is registered from scratch with KISS-ICP's defaults (as ``run`` configures it: KITTI's
+elevation correction, deskewing off for KITTI's compensated scans, on for the simulator's raw
+sweeps), and every consecutive pair's relative pose is compared with ground truth: translation error
+in cm, rotation error in millidegrees, and the translation error as a percentage of the motion. The
+replica is the world ``simulate --trajectory poses/00.txt`` builds around the same route, so the same
+frame numbers are the same places and speeds.
+
+    python benchmarks/bench_real_vs_sim_odometry.py REPLICA_SEQ_DIR
+
+(REPLICA_SEQ_DIR: e.g. OUT/sequences/00 of ``regrace-slam simulate --trajectory
+../shared/data/kitti/poses/00.txt --calib ../shared/data/kitti/calib/00.txt --out OUT``.) The first
+pair of each run registers against a map of one scan, for real and simulated alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from regrace_slam.config import OdometryConfig  # noqa: E402
+from regrace_slam.geometry import rigid_inverse, rotation_angle_deg  # noqa: E402
+from regrace_slam.io.kitti import KittiSequence  # noqa: E402
+from regrace_slam.odometry import KissOdometry, for_sequence  # noqa: E402
+
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
+RUNS = [list(range(0, 6)), list(range(1000, 1010)), [94, 95], [198, 199]]
+
+
+def _link_run(
+    root: Path,
+    frames: list[int],
+    velodyne: dict[int, Path],
+    calib: Path,
+    times: Path,
+    poses: Path,
+    extra: list[Path],
+) -> Path:
+    seq = root / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    for f in frames:
+        (seq / "velodyne" / f"{f:06d}.bin").symlink_to(velodyne[f].resolve())
+    (seq / "calib.txt").symlink_to(calib.resolve())
+    (seq / "times.txt").symlink_to(times.resolve())
+    (seq / "poses.txt").symlink_to(poses.resolve())
+    for path in extra:
+        (seq / path.name).symlink_to(path.resolve())
+    return seq
+
+
+def pair_errors(seq_dir: Path) -> np.ndarray:
+    """(pairs, 3): translation error (m), rotation error (deg), motion (m) of each consecutive pair."""
+    seq = KittiSequence(seq_dir)
+    odom = KissOdometry(for_sequence(OdometryConfig(), seq))
+    est = np.stack([odom.register(seq.frame(i)) for i in range(len(seq))])
+    gt = seq.gt_poses
+    rows = []
+    for i in range(len(seq) - 1):
+        rel_est = rigid_inverse(est[i]) @ est[i + 1]
+        rel_gt = rigid_inverse(gt[i]) @ gt[i + 1]
+        err = rigid_inverse(rel_gt) @ rel_est
+        rows.append(
+            [np.linalg.norm(err[:3, 3]), rotation_angle_deg(err[:3, :3]), np.linalg.norm(rel_gt[:3, 3])]
+        )
+    return np.asarray(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("replica", type=Path, help="the simulated KITTI-00 replica's sequence folder")
+    args = ap.parse_args()
+    real_velo = {
+        int(p.stem): p for d in ("00", "00_1000") for p in (KITTI / "real" / d / "velodyne").glob("*.bin")
+    }
+    sim_velo = {int(p.stem): p for p in (args.replica / "velodyne").glob("*.bin")}
+    sim_extra = [p for p in (args.replica / "world.json",) if p.is_file()]
+    results = {"real": [], "simulated": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, frames in enumerate(RUNS):
+            real = _link_run(
+                Path(tmp) / f"real{k}",
+                frames,
+                real_velo,
+                KITTI / "calib" / "00.txt",
+                KITTI / "times" / "00.txt",
+                KITTI / "poses" / "00.txt",
+                [],
+            )
+            sim = _link_run(
+                Path(tmp) / f"sim{k}",
+                frames,
+                sim_velo,
+                args.replica / "calib.txt",
+                args.replica / "times.txt",
+                args.replica / "poses.txt",
+                sim_extra,
+            )
+            for name, seq in (("real", real), ("simulated", sim)):
+                e = pair_errors(seq)
+                results[name].append(e)
+                print(
+                    f"{name:9s} frames {frames[0]}-{frames[-1]}: translation error "
+                    + " ".join(f"{100 * t:.1f}" for t in e[:, 0])
+                    + " cm",
+                    flush=True,
+                )
+    print()
+    summary = {}
+    for name, runs in results.items():
+        e = np.concatenate(runs)
+        summary[name] = e
+        print(
+            f"{name:9s} {len(e)} pairs: translation error mean {100 * e[:, 0].mean():.2f} cm "
+            f"(median {100 * np.median(e[:, 0]):.2f}), "
+            f"{100 * (e[:, 0] / e[:, 2]).mean():.2f} % of the motion; "
+            f"rotation error mean {1000 * e[:, 1].mean():.1f} mdeg"
+        )
+    r, s = summary["real"], summary["simulated"]
+    print(
+        f"real / simulated: translation error x{r[:, 0].mean() / s[:, 0].mean():.1f}, "
+        f"rotation error x{r[:, 1].mean() / s[:, 1].mean():.1f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
