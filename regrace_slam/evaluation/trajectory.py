@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from regrace_slam.geometry import rigid_inverse, rotation_angles
+from regrace_slam.io.kitti import camera_poses_from_velo
 
 KITTI_SEGMENT_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 KITTI_STEP_FRAMES = 10
@@ -131,12 +132,6 @@ def path_distances(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def to_camera_frame(poses_lidar: np.ndarray, Tr: np.ndarray) -> np.ndarray:
-    """LiDAR-frame poses in KITTI's left-camera frame: P_cam = Tr @ T_velo @ inv(Tr)."""
-    Tr = np.asarray(Tr, dtype=np.float64)
-    return Tr @ np.asarray(poses_lidar, dtype=np.float64) @ np.linalg.inv(Tr)
-
-
 @dataclass(frozen=True)
 class KittiSegments:
     """The KITTI devkit's per-segment errors: ``t_err`` in m/m and ``r_err`` in rad/m."""
@@ -165,7 +160,7 @@ def kitti_segments(
     the devkit's rule, which the published leaderboard figures use."""
     est, gt = _check_pair(est, gt)
     if Tr is not None:
-        est, gt = to_camera_frame(est, Tr), to_camera_frame(gt, Tr)
+        est, gt = camera_poses_from_velo(est, Tr), camera_poses_from_velo(gt, Tr)
     dist = path_distances(gt)
     first = np.arange(0, len(gt), step_frames)
     lengths = np.asarray(lengths_m, dtype=np.float64)

@@ -14,9 +14,9 @@ from regrace_slam.evaluation.trajectory import (
     kitti_errors,
     kitti_segments,
     rpe,
-    to_camera_frame,
     umeyama_align,
 )
+from regrace_slam.io.kitti import camera_poses_from_velo
 
 KITTI = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "kitti"
 
@@ -126,7 +126,7 @@ def test_kitti_errors_use_the_camera_frame_when_calibrated(orb_and_gt):
     Tr = read_calib(KITTI / "calib" / "00.txt")
     inv = np.linalg.inv(Tr)
     est_velo, gt_velo = inv @ est @ Tr, inv @ gt @ Tr
-    np.testing.assert_allclose(to_camera_frame(gt_velo, Tr), gt, atol=1e-9)
+    np.testing.assert_allclose(camera_poses_from_velo(gt_velo, Tr), gt, atol=1e-9)
     assert kitti_errors(est_velo, gt_velo, Tr) == pytest.approx(kitti_errors(est, gt), rel=1e-9)
     # Scored in the LiDAR frame instead, the translational error changes (by the lever arm).
     lidar_t, camera_t = kitti_errors(est_velo, gt_velo)[0], kitti_errors(est, gt)[0]
