@@ -21,11 +21,41 @@ from regrace_slam.io.kitti import camera_poses_from_velo
 KITTI = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "kitti"
 
 
-@pytest.fixture(scope="module")
-def orb_and_gt():
+# KITTI's Tr of sequence 00, rounded: the lever arm the camera-frame test needs, without ../shared.
+TR_00 = np.array(
+    [
+        [0.0, -1.0, -0.008, -0.012],
+        [-0.007, 0.008, -1.0, -0.054],
+        [1.0, 0.0, -0.007, -0.292],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+
+
+def _seeded_pair() -> tuple[np.ndarray, np.ndarray]:
+    """A 1.6 km winding route (camera-like frame) and the drift model's 0.7 % drift of it."""
+    from scipy.spatial.transform import Rotation
+
+    from regrace_slam.evaluation.drift import drift_to_level
+
+    s = np.arange(0.0, 1600.0, 1.0)
+    heading = 0.004 * s + 0.6 * np.sin(s / 90.0)
+    xy = np.cumsum(np.c_[np.cos(heading), np.sin(heading)], axis=0)
+    gt = np.tile(np.eye(4), (len(s), 1, 1))
+    gt[:, :3, :3] = Rotation.from_euler("z", heading[:, None]).as_matrix()
+    gt[:, :2, 3], gt[:, 2, 3] = xy, 2.0 * np.sin(s / 400.0)
+    return drift_to_level(gt, 0.7, seed=5).poses, gt
+
+
+@pytest.fixture(scope="module", params=["real", "seeded"])
+def orb_and_gt(request):
+    """ORB-SLAM2's KITTI 00 estimate against ground truth (real, from ../shared/data), or a seeded
+    drift of a synthetic route (everywhere): the metrics must agree with evo on both."""
+    if request.param == "seeded":
+        return _seeded_pair()
     est_path, gt_path = KITTI / "trajectories" / "00_orb_slam2_stereo.txt", KITTI / "poses" / "00.txt"
     if not (est_path.is_file() and gt_path.is_file()):
-        pytest.skip(f"KITTI trajectories not found under {KITTI} (they live in ../shared/data)")
+        pytest.skip(f"real KITTI trajectories not found under {KITTI} (they live in ../shared/data)")
     from regrace_slam.io.trajectory import read_kitti_poses
 
     return read_kitti_poses(est_path), read_kitti_poses(gt_path)
@@ -87,7 +117,7 @@ def _evo_kitti_segments(est, gt):
     return out
 
 
-def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
+def test_kitti_translation_error_matches_evo_rpe(orb_and_gt, request):
     """evo's RPE over path-length pairs from the reference, per segment length, divided by the
     length and averaged over segments starting every 10th frame, is the KITTI t_err. evo ends a
     segment at the frame nearest to L metres, the devkit at the first frame beyond: on the segments
@@ -105,9 +135,10 @@ def test_kitti_translation_error_matches_evo_rpe(orb_and_gt):
         assert ours[tuple(key)] == pytest.approx(ratio, rel=1e-9)
     t_pct, r_deg = kitti_errors(est, gt)
     assert t_pct == pytest.approx(100.0 * np.mean([r for *_, r in evo]), rel=5e-3)
-    # The published devkit figure of ORB-SLAM2 stereo on 00 is 0.70 % and 0.25 deg/100 m.
-    assert t_pct == pytest.approx(0.70, abs=0.01)
-    assert r_deg == pytest.approx(0.25, abs=0.01)
+    if request.node.callspec.params["orb_and_gt"] == "real":
+        # The published devkit figure of ORB-SLAM2 stereo on 00 is 0.70 % and 0.25 deg/100 m.
+        assert t_pct == pytest.approx(0.70, abs=0.01)
+        assert r_deg == pytest.approx(0.25, abs=0.01)
 
 
 def test_kitti_translation_error_with_evo_segment_ends_matches_evo(orb_and_gt):
@@ -123,7 +154,7 @@ def test_kitti_errors_use_the_camera_frame_when_calibrated(orb_and_gt):
     from regrace_slam.io.kitti import read_calib
 
     est, gt = orb_and_gt
-    Tr = read_calib(KITTI / "calib" / "00.txt")
+    Tr = read_calib(KITTI / "calib" / "00.txt") if (KITTI / "calib" / "00.txt").is_file() else TR_00
     inv = np.linalg.inv(Tr)
     est_velo, gt_velo = inv @ est @ Tr, inv @ gt @ Tr
     np.testing.assert_allclose(camera_poses_from_velo(gt_velo, Tr), gt, atol=1e-9)
