@@ -24,6 +24,36 @@ def _progress(console: Console) -> Progress:
     return progress_bar(console, "info")
 
 
+def _validation(log: dict) -> dict:
+    return {"recall@1": float("nan"), "recall@5": float("nan"), "queries": 0, **(log["validation"] or {})}
+
+
+def _epoch_info(log: dict) -> str:
+    return f"loss {log['loss']:.3f}  val R@1 {_validation(log)['recall@1']:.3f}"
+
+
+def _epoch_line(log: dict) -> str:
+    v = _validation(log)
+    return (
+        f"epoch {log['epoch']} ({log['stage']}): loss {log['loss']:.4f} (triplet "
+        f"{log['triplet']:.4f}, bce {log['bce']:.4f}), {log['train_seconds']:.0f} s, "
+        f"val R@1 {v['recall@1']:.3f} R@5 {v['recall@5']:.3f} ({int(v['queries'])} revisit queries)"
+    )
+
+
+def _write_weights(trainer, metadata: dict, console: Console) -> None:
+    from regrace_slam.io.atomic import atomic_write_text
+
+    weights = trainer.export(metadata=metadata)
+    atomic_write_text(weights.with_suffix(".json"), json.dumps(metadata, indent=2, default=float) + "\n")
+    u, t = trainer.untrained or {}, metadata["validation_trained"] or {}
+    console.print(
+        f"wrote {weights}: val R@1 untrained {u.get('recall@1', float('nan')):.3f} -> trained "
+        f"{t.get('recall@1', float('nan')):.3f} (epoch {metadata['exported_epoch']})",
+        highlight=False,
+    )
+
+
 def register(app: typer.Typer) -> None:
     @app.command("train")
     def train_command(
@@ -106,24 +136,8 @@ def register(app: typer.Typer) -> None:
                 bar.update(batch_task, completed=b + 1, total=n, info=f"loss {loss:.3f}")
 
             def on_epoch(log: dict) -> None:
-                v = {
-                    "recall@1": float("nan"),
-                    "recall@5": float("nan"),
-                    "queries": 0,
-                    **(log["validation"] or {}),
-                }
-                bar.update(
-                    epoch_task,
-                    completed=log["epoch"],
-                    info=f"loss {log['loss']:.3f}  val R@1 {v.get('recall@1', float('nan')):.3f}",
-                )
-                console.print(
-                    f"epoch {log['epoch']} ({log['stage']}): loss {log['loss']:.4f} (triplet "
-                    f"{log['triplet']:.4f}, bce {log['bce']:.4f}), {log['train_seconds']:.0f} s, "
-                    f"val R@1 {v['recall@1']:.3f} R@5 {v['recall@5']:.3f} "
-                    f"({int(v['queries'])} revisit queries)",
-                    highlight=False,
-                )
+                bar.update(epoch_task, completed=log["epoch"], info=_epoch_info(log))
+                console.print(_epoch_line(log), highlight=False)
 
             if resume and (out / "checkpoint.pt").is_file():
                 console.print(f"resuming from {out / 'checkpoint.pt'}", highlight=False)
@@ -134,13 +148,4 @@ def register(app: typer.Typer) -> None:
             command, revision, train_dirs, val_dir, out, cfg, trainer, len(train_set), len(val_set),
             time.perf_counter() - start, device, torch.get_num_threads(),
         )
-        weights = trainer.export(metadata=metadata)
-        from regrace_slam.io.atomic import atomic_write_text
-
-        atomic_write_text(weights.with_suffix(".json"), json.dumps(metadata, indent=2, default=float) + "\n")
-        u, t = trainer.untrained or {}, metadata["validation_trained"] or {}
-        console.print(
-            f"wrote {weights}: val R@1 untrained {u.get('recall@1', float('nan')):.3f} -> trained "
-            f"{t.get('recall@1', float('nan')):.3f}",
-            highlight=False,
-        )
+        _write_weights(trainer, metadata, console)
