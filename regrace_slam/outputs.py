@@ -29,8 +29,9 @@ def trajectory_metrics(estimate: np.ndarray, truth: np.ndarray | None, calib: np
     if truth is None:
         return {"ate_rmse_m": None, "kitti_t_err_pct": None, "kitti_r_err_deg_100m": None}
     t_err, r_err = kitti_errors(estimate, truth, calib)
+    ate = float(ate_rmse(estimate, truth))
     return {
-        "ate_rmse_m": float(ate_rmse(estimate, truth)),
+        "ate_rmse_m": ate if np.isfinite(ate) else None,
         "kitti_t_err_pct": None if not np.isfinite(t_err) else float(t_err),
         "kitti_r_err_deg_100m": None if not np.isfinite(r_err) else float(r_err),
     }

@@ -35,7 +35,21 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     poses = np.tile(np.eye(4), (values.shape[0], 1, 1))
     poses[:, :3, :4] = values.reshape(-1, 3, 4)
     _check_rotations(path, poses)
+    _check_positions(path, poses[:, :3, 3])
     return poses
+
+
+# Farther from the origin than any map coordinate (UTM northings stay under 1e7 m): a corrupt value,
+# which would overflow every distance and metric computed from it.
+IMPLAUSIBLE_POSITION_M = 1e8
+
+
+def _check_positions(path: Path, positions: np.ndarray) -> None:
+    far = np.flatnonzero(np.abs(positions).max(axis=1) > IMPLAUSIBLE_POSITION_M)
+    if far.size:
+        raise InputError(
+            path, f"line {far[0] + 1}: a position farther than {IMPLAUSIBLE_POSITION_M:.0e} m from the origin"
+        )
 
 
 def _check_rotations(path: Path, poses: np.ndarray) -> None:
@@ -75,6 +89,7 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     poses = np.tile(np.eye(4), (values.shape[0], 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(values[:, 4:8]).as_matrix()
     poses[:, :3, 3] = values[:, 1:4]
+    _check_positions(path, poses[:, :3, 3])
     return values[:, 0], poses
 
 

@@ -46,3 +46,18 @@ def test_unreadable_poses_name_the_file(tmp_path):
     (tmp_path / "p.txt").write_text("1 2 nan_oops\n")
     with pytest.raises(InputError, match="p.txt"):
         read_kitti_poses(tmp_path / "p.txt")
+
+
+def test_poses_that_are_not_poses_name_their_line(tmp_path):
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    far, sheared = poses.copy(), poses.copy()
+    far[2, 0, 3] = 1e300  # a corrupt value: every distance from it overflows
+    sheared[3, :3, :3] *= 2.0
+    for name, bad, line, problem in (
+        ("far", far, 3, "farther than"),
+        ("shear", sheared, 4, "not a rotation"),
+    ):
+        path = tmp_path / f"{name}.txt"
+        write_kitti_poses(path, bad)
+        with pytest.raises(InputError, match=f"{name}.txt: line {line}: .*{problem}"):
+            read_kitti_poses(path)
