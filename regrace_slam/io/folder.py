@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.errors import InputError
-from regrace_slam.io.kitti import SCAN_PERIOD_S, Frame, KittiSequence, ScanSequence, unusable_points
+from regrace_slam.io.kitti import SCAN_PERIOD_S, Frame, KittiSequence, ScanSequence, usable_points
 
 
 class FolderSequence(ScanSequence):
@@ -52,7 +52,7 @@ class FolderSequence(ScanSequence):
             points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         except Exception as err:  # open3d and the other readers raise their own types for bad files
             raise InputError(path, f"not a readable point cloud ({type(err).__name__}: {err})") from None
-        keep = unusable_points(path, points)
+        keep = usable_points(path, points)
         if keep is not None:
             points = points[keep]
         if points.shape[0] == 0:

@@ -94,13 +94,14 @@ def read_times(path: str | Path) -> np.ndarray:
 IMPLAUSIBLE_RANGE_M = 1000.0
 
 
-def unusable_points(path: Path, points: np.ndarray) -> np.ndarray | None:
+def usable_points(path: Path, points: np.ndarray) -> np.ndarray | None:
     """The mask of points to keep (None: all of them), after one warning line naming the file, for
     points with non-finite coordinates or beyond ``IMPLAUSIBLE_RANGE_M``."""
     xyz = points[:, :3]
     # One reduction over the whole array first: the per-point one costs 3 ms a scan.
     with np.errstate(invalid="ignore"):
-        if np.isfinite(points).all() and np.abs(xyz).max() <= IMPLAUSIBLE_RANGE_M:
+        limit = IMPLAUSIBLE_RANGE_M
+        if np.isfinite(points).all() and -limit <= xyz.min() and xyz.max() <= limit:
             return None
         finite = np.isfinite(points).all(axis=1)
         near = (np.abs(xyz) <= IMPLAUSIBLE_RANGE_M).all(axis=1)
@@ -344,7 +345,7 @@ class KittiSequence(ScanSequence):
             frame.semantic, frame.instance = read_label(label_file, xyzi.shape[0], scan_file)
             if self.probability_dir is not None:
                 frame.probabilities = self._read_probabilities(scan_file, xyzi.shape[0])
-        finite = unusable_points(scan_file, xyzi)
+        finite = usable_points(scan_file, xyzi)
         if finite is not None:
             frame.points, frame.intensity = frame.points[finite], frame.intensity[finite]
             for field in ("semantic", "instance", "probabilities"):
