@@ -3,9 +3,11 @@ fusing, clustering and inference for the submaps it already has."""
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 from regrace_slam.config import Config
+from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.io.store import fingerprint, load_arrays, save_arrays
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.cache import object_arrays, objects_from_arrays
@@ -49,7 +51,11 @@ class SubmapCache:
         data = load_arrays(path, self.fingerprint, ("centres", "points", "normals", "labels", "voxel_counts"))
         if data is None:
             return None
-        objects = objects_from_arrays(path, data)
+        try:
+            objects = objects_from_arrays(path, data)
+        except InputError as err:  # arrays that disagree: recomputed, like any damaged entry
+            warnings.warn(f"{err}; recomputing it", InputWarning, stacklevel=2)
+            return None
         descriptor = None
         if "global_descriptor" in data and "object_features" in data:
             descriptor = SubmapDescriptor(submap_id, data["global_descriptor"], data["object_features"])
