@@ -44,16 +44,25 @@ def reuse_freed_memory() -> bool:
 
 @contextlib.contextmanager
 def limited_threads(n: int = 1) -> Iterator[None]:
+    """At most ``n`` threads in torch, the BLAS and Open3D, process-wide, for the block.
+
+    Open3D runs on TBB, which ``OMP_NUM_THREADS`` and threadpoolctl do not reach; its parallel
+    reductions (point-to-plane ICP's normal equations) also add the threads' partial sums in
+    whatever order they finish, so with one thread a loop's registration, and from it the SLAM
+    poses, are the same bytes on every run (``tests/test_pipeline.py``)."""
+    import open3d as o3d
     import torch
     from threadpoolctl import threadpool_limits
 
     before = torch.get_num_threads()
     torch.set_num_threads(n)
+    o3d.utility.set_max_threads(n)
     try:
         with threadpool_limits(limits=n):
             yield
     finally:
         torch.set_num_threads(before)
+        o3d.utility.set_max_threads(0)  # Open3D's own default again
 
 
 def lower_thread_priority(increment: int) -> bool:

@@ -110,11 +110,6 @@ def test_run_writes_every_output(run_dir):
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["submaps"]["deskew"] is True
 
 
-@pytest.mark.xfail(
-    reason="known defect: with loops closed, poses_slam.txt can differ in its last digits between two "
-    "runs (the odometry does not); the cause is not found yet",
-    strict=False,
-)
 def test_same_inputs_give_bit_identical_outputs(tiny, weights, tmp_path):
     """The README's promise: a second run of the same inputs writes the same bytes, on a run that
     closes loops (so detection, registration and the back-end are all in it). The tiny route comes
