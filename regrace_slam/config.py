@@ -292,6 +292,9 @@ class BackendConfig(Section):
     gnc_gate_min_loops: int = Field(50, ge=0)
     gnc_gate_factor: float = Field(100.0, gt=1)
     gnc_inner_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations per GNC step")
+    gnc_weight_threshold: float = Field(
+        0.5, gt=0, lt=1, description="a loop whose GNC weight ends below this is removed (TLS: 0 or 1)"
+    )
     # iSAM2 relinearizes variables whose update exceeds the threshold, every relinearize_skip updates.
     relinearize_threshold: float = Field(0.1, gt=0)
     relinearize_skip: int = Field(10, ge=1)

@@ -38,7 +38,7 @@ import numpy as np
 from regrace_slam.config import Config
 from regrace_slam.io.kitti import Frame
 from regrace_slam.runtime import become_helper, lower_thread_priority
-from regrace_slam.submaps import PendingSubmap, ScanStore, SweepMotion, WindowTracker, buffer_scan
+from regrace_slam.submaps import PendingSubmap, ScanStore, WindowTracker
 
 QUEUE_SCANS = 64  # scans in flight (about 1.8 MB each for fusion): lets odometry run two windows ahead
 READ_AHEAD = 8  # scans the reader prepares ahead of the registration
@@ -111,14 +111,13 @@ def _frontend_main(
     every pose and closed window goes through ``out_q`` in order."""
     from threadpoolctl import threadpool_limits
 
-    from regrace_slam.odometry import KissOdometry, OdometryCache
+    from regrace_slam.odometry import OdometryCache, OdometryRun
 
     become_helper(parent)
     try:
         with threadpool_limits(limits=1):
             odo_cache = OdometryCache(*cache_spec) if cache_spec is not None else None
-            # Every pose known (given odometry, a complete cache): KISS-ICP has nothing to do.
-            odom = KissOdometry(cfg.odometry) if cached_poses.shape[0] < n else None
+            odometry = OdometryRun(cfg.odometry, n, cached_poses, odo_cache)
             tracker = WindowTracker(cfg.submaps)
             seconds = {"odometry": 0.0}
             for i in range(n):
@@ -128,22 +127,12 @@ def _frontend_main(
                     return
                 _, work, read_seconds = payload
                 t0 = time.perf_counter()
-                if odom is None:
-                    pose = cached_poses[i]
-                elif i < cached_poses.shape[0]:
-                    pose = cached_poses[i]
-                    odom.replay_prepared(work, pose)
-                else:
-                    pose = odom.register_prepared(work)
-                    if odo_cache is not None and (i + 1) % 100 == 0:
-                        odo_cache.save(odom.poses)
+                pose = odometry.step(i, work)
                 closed, keep_from = tracker.step(i, pose[:3, 3])
                 seconds["odometry"] += read_seconds + time.perf_counter() - t0
                 out_q.put(("scan", (i, pose, closed, keep_from)))
                 scans_done.value = i + 1
-            poses = np.asarray(odom.poses) if odom is not None else np.asarray(cached_poses[:n])
-            if odo_cache is not None:
-                odo_cache.save(poses)
+            poses = odometry.finish()
             out_q.put(("scan", (-1, None, tracker.finish(), None)))
             out_q.put(("done", FrontendResult(poses, seconds)))
     except KeyboardInterrupt:
@@ -186,8 +175,7 @@ class Frontend:
         self._fusion_in, self._fusion_out = ctx.Pipe(duplex=False)
         self._fusion: queue.Queue = queue.Queue()
         self._drain = threading.Thread(target=self._drain_fusion, name="regrace-fusion", daemon=True)
-        self._store = ScanStore(cfg.submaps.voxel_m)
-        self._motion = SweepMotion(cfg.submaps.deskew)
+        self._store = ScanStore(cfg.submaps)
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
         self._reader = ctx.Process(
@@ -242,14 +230,11 @@ class Frontend:
             kind, payload = self._get(self._queue)
             if kind == "scan":
                 i, pose, closed, keep_from = payload
+                frame = self._next_fusion(i) if i >= 0 else None
                 t0 = time.perf_counter()
-                scan = None
-                if i >= 0:
-                    frame = self._next_fusion(i)
-                    motion = self._motion.step(i, pose)
-                    scan = buffer_scan(frame, pose, self._store.voxel_m, motion)
+                pending = self._store.receive(i, frame, pose, closed, keep_from)
                 self._buffer_seconds += time.perf_counter() - t0
-                yield from self._store.receive(i, scan, closed, keep_from)
+                yield from pending
             elif kind == "done":
                 payload.seconds["submap"] = self._buffer_seconds
                 self.result = payload
@@ -287,3 +272,61 @@ class Frontend:
                 raise FrontendError(
                     f"the {process.name} process exited (code {process.exitcode}) before finishing"
                 ) from None
+
+
+class InlineFrontend:
+    """The front-end's work in the calling thread, scan after scan: the same iterator, poses and
+    windows as ``Frontend`` (``tests/test_frontend.py`` holds them bit-identical), with no process
+    of its own. For a debugger or profiler, a platform where forking is unwelcome, and as the
+    sequential reference that the parallel one must reproduce."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        sequence,
+        n: int,
+        cached_poses: np.ndarray,
+        cache_spec=None,
+        stop: threading.Event | None = None,
+    ):
+        from regrace_slam.odometry import OdometryCache, OdometryRun
+
+        self._sequence = sequence
+        self._n = n
+        cache = OdometryCache(*cache_spec) if cache_spec is not None else None
+        self._odometry = OdometryRun(cfg.odometry, n, cached_poses, cache)
+        self._tracker = WindowTracker(cfg.submaps)
+        self._store = ScanStore(cfg.submaps)
+        self._stop = stop or threading.Event()
+        self._scans_done = 0
+        self.result: FrontendResult | None = None
+
+    @property
+    def scans_done(self) -> int:
+        return self._scans_done
+
+    def __enter__(self) -> InlineFrontend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def submaps(self) -> Iterator[PendingSubmap]:
+        """The closed windows in order."""
+        seconds = {"odometry": 0.0, "submap": 0.0}
+        for i in range(self._n):
+            if self._stop.is_set():
+                raise KeyboardInterrupt
+            t0 = time.perf_counter()
+            frame = self._sequence.frame(i)
+            pose = self._odometry.step(i, self._odometry.prepare(frame))
+            closed, keep_from = self._tracker.step(i, pose[:3, 3])
+            t1 = time.perf_counter()
+            pending = self._store.receive(i, _for_fusion(frame), pose, closed, keep_from)
+            seconds["odometry"] += t1 - t0
+            seconds["submap"] += time.perf_counter() - t1
+            self._scans_done = i + 1
+            yield from pending
+        poses = self._odometry.finish()
+        yield from self._store.receive(-1, None, None, self._tracker.finish(), None)
+        self.result = FrontendResult(poses, seconds)

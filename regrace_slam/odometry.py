@@ -158,6 +158,55 @@ class OdometryCache:
         save_arrays(self.path, self.fingerprint, {"poses": poses})
 
 
+class OdometryRun:
+    """KISS-ICP over a sequence's scans in order, from a prefix of known poses (a cache, or every
+    pose given): the known ones are replayed (``KissOdometry.replay``), the rest registered, and the
+    cache extended every ``save_every`` scans. The one odometry loop, which the front-end process,
+    the in-process front-end and ``run_odometry`` all drive."""
+
+    def __init__(
+        self,
+        cfg: OdometryConfig,
+        n: int,
+        known: np.ndarray,
+        cache: OdometryCache | None = None,
+        save_every: int = 100,
+    ):
+        self.n = n
+        self._known = np.asarray(known, dtype=np.float64).reshape(-1, 4, 4)[:n]
+        self._cache = cache
+        self._save_every = save_every
+        # Every pose known: KISS-ICP has nothing to do, not even to prepare the scans.
+        self._odom = KissOdometry(cfg) if self._known.shape[0] < n else None
+
+    @property
+    def needs_scans(self) -> bool:
+        """Whether ``step`` needs each scan prepared (``prepare``); not when every pose is known."""
+        return self._odom is not None
+
+    def prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray] | None:
+        return self._odom.prepare(frame) if self._odom is not None else None
+
+    def step(self, i: int, prepared: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+        """The pose of scan ``i`` (scans come in order), from its ``prepare`` output."""
+        if self._odom is None:
+            return self._known[i]
+        if i < self._known.shape[0]:
+            self._odom.replay_prepared(prepared, self._known[i])
+            return self._known[i]
+        pose = self._odom.register_prepared(prepared)
+        if self._cache is not None and (i + 1) % self._save_every == 0:
+            self._cache.save(self._odom.poses)
+        return pose
+
+    def finish(self, save: bool = True) -> np.ndarray:
+        """Every pose (n, 4, 4), saved to the cache unless ``save`` is False."""
+        poses = np.asarray(self._odom.poses) if self._odom is not None else self._known.copy()
+        if self._cache is not None and save:
+            self._cache.save(poses)
+        return poses
+
+
 def run_odometry(
     sequence, cfg: OdometryConfig, cache_dir: str | Path | None = None, progress=None, save_every: int = 100
 ) -> np.ndarray:
@@ -166,27 +215,14 @@ def run_odometry(
     ``progress``: optional callable advanced once per scan."""
     n = len(sequence)
     cfg = for_sequence(cfg, sequence)
-    cache = None
-    cached = np.zeros((0, 4, 4))
-    if cache_dir is not None:
-        cache = OdometryCache(cache_dir, odometry_fingerprint(cfg, sequence, n))
-        cached = cache.load()[:n]
-    if cached.shape[0] == n:
+    cache = None if cache_dir is None else OdometryCache(cache_dir, odometry_fingerprint(cfg, sequence, n))
+    run = OdometryRun(cfg, n, cache.load() if cache is not None else np.zeros((0, 4, 4)), cache, save_every)
+    if not run.needs_scans:
         if progress:
             progress(n)
-        return cached
-    odom = KissOdometry(cfg)
+        return run.finish(save=False)
     for i in range(n):
-        frame = sequence.frame(i)
-        if i < cached.shape[0]:
-            odom.replay(frame, cached[i])
-        else:
-            odom.register(frame)
-            if cache is not None and (i + 1) % save_every == 0:
-                cache.save(odom.poses)
+        run.step(i, run.prepare(sequence.frame(i)))
         if progress:
             progress(1)
-    result = np.asarray(odom.poses)
-    if cache is not None:
-        cache.save(result)
-    return result
+    return run.finish()

@@ -21,7 +21,7 @@ import numpy as np
 from regrace_slam.backend import PoseGraph, interpolate_scan_poses
 from regrace_slam.config import Config, resolve_deskew
 from regrace_slam.errors import InputError
-from regrace_slam.frontend import BACKGROUND_NICE, Frontend
+from regrace_slam.frontend import BACKGROUND_NICE, Frontend, InlineFrontend
 from regrace_slam.geometry import snap_pose
 from regrace_slam.loops.closer import LoopCloser, LoopRecord
 from regrace_slam.model.describe import Describer
@@ -83,8 +83,12 @@ class SlamPipeline:
         resume: bool = False,
         progress: Callable[[dict], None] | None = None,
         on_submap: Callable[[SubmapRecord, SubmapObjects, SubmapDescriptor | None], None] | None = None,
+        processes: bool = True,
     ):
         self.cfg = config if config is not None else Config()
+        # The front-end in processes of its own (``Frontend``), or in the loop thread (``InlineFrontend``:
+        # the same result, one core, nothing forked).
+        self.frontend = Frontend if processes else InlineFrontend
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.resume = resume
         self.progress = progress
@@ -119,7 +123,7 @@ class SlamPipeline:
         closer = LoopCloser(self.cfg.loops, self.cfg.registration, self.cfg.backend)
         submaps: list[SubmapRecord] = []
         cache_spec = (odo_cache.path.parent, odo_cache.fingerprint) if odo_cache is not None else None
-        with Frontend(cfg, sequence, n, cached, cache_spec, stop) as frontend:
+        with self.frontend(cfg, sequence, n, cached, cache_spec, stop) as frontend:
             lower_thread_priority(BACKGROUND_NICE)  # after the fork: the front-end keeps its priority
             for pending in frontend.submaps():
                 objects, descriptor = self._describe(pending, labelled, submap_cache, timer)

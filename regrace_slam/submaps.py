@@ -360,22 +360,31 @@ class WindowTracker:
 
 
 class ScanStore:
-    """The buffered scans of the open windows; turns closed windows into pending submaps."""
+    """The buffered scans of the open windows (each deskewed and pre-aggregated as it arrives);
+    turns the windows a ``WindowTracker`` closed into pending submaps. The one submap assembly:
+    ``SubmapBuilder`` runs it beside its tracker, the multi-process front-end runs it in the main
+    process while the tracker runs beside the odometry."""
 
-    def __init__(self, voxel_m: float):
-        self.voxel_m = voxel_m
+    def __init__(self, cfg: SubmapConfig):
+        self.voxel_m = cfg.voxel_m
+        self._motion = SweepMotion(cfg.deskew)
         self._scans: dict[int, BufferedScan] = {}
 
     def __len__(self) -> int:
         return len(self._scans)
 
     def receive(
-        self, i: int, scan: BufferedScan | None, closed: list[Window], keep_from: int | None
+        self,
+        i: int,
+        frame: Frame | None,
+        pose: np.ndarray | None,
+        closed: list[Window],
+        keep_from: int | None,
     ) -> list[PendingSubmap]:
-        """Store scan ``i`` (None at the end), build the ``closed`` windows, drop scans before
-        ``keep_from`` (None: all)."""
-        if scan is not None:
-            self._scans[i] = scan
+        """Buffer scan ``i`` at ``pose`` (None at the end), build the ``closed`` windows, drop scans
+        before ``keep_from`` (None: all)."""
+        if frame is not None:
+            self._scans[i] = buffer_scan(frame, pose, self.voxel_m, self._motion.step(i, pose))
         pending = [
             PendingSubmap(
                 w.id,
@@ -400,8 +409,7 @@ class SubmapBuilder:
     def __init__(self, cfg: SubmapConfig):
         self.cfg = cfg
         self._tracker = WindowTracker(cfg)
-        self._store = ScanStore(cfg.voxel_m)
-        self._motion = SweepMotion(cfg.deskew)
+        self._store = ScanStore(cfg)
 
     def add(self, frame: Frame, pose: np.ndarray) -> list[Submap]:
         """Buffer one scan (its pose T_world_scan); return the submaps this scan closed."""
@@ -409,9 +417,9 @@ class SubmapBuilder:
 
     def add_pending(self, frame: Frame, pose: np.ndarray) -> list[PendingSubmap]:
         """Like ``add``, but the closed windows are returned unfused, to be built elsewhere."""
-        scan = buffer_scan(frame, pose, self.cfg.voxel_m, self._motion.step(frame.index, pose))
-        closed, keep_from = self._tracker.step(frame.index, scan.pose[:3, 3])
-        return self._store.receive(frame.index, scan, closed, keep_from)
+        pose = np.asarray(pose, dtype=np.float64)
+        closed, keep_from = self._tracker.step(frame.index, pose[:3, 3])
+        return self._store.receive(frame.index, frame, pose, closed, keep_from)
 
     @property
     def buffered_scans(self) -> int:
@@ -422,7 +430,7 @@ class SubmapBuilder:
         return [p.build() for p in self.finish_pending()]
 
     def finish_pending(self) -> list[PendingSubmap]:
-        return self._store.receive(-1, None, self._tracker.finish(), None)
+        return self._store.receive(-1, None, None, self._tracker.finish(), None)
 
 
 @dataclass

@@ -1,5 +1,5 @@
-"""The front-end processes (reader, odometry): windows arrive in order, and a process that dies
-ends the run with an error instead of a hang."""
+"""The front-end processes (reader, odometry): windows arrive in order, a process that dies ends the
+run with an error instead of a hang, and the in-process front-end gives the same bytes."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import signal
 import numpy as np
 import pytest
 
-from regrace_slam.config import Config
-from regrace_slam.frontend import Frontend, FrontendError
-from regrace_slam.io.kitti import Frame
+from regrace_slam.config import Config, resolve_deskew
+from regrace_slam.frontend import Frontend, FrontendError, InlineFrontend
+from regrace_slam.io.kitti import Frame, KittiSequence
 
 
 class _Corridor:
@@ -75,3 +75,30 @@ def test_a_reader_that_dies_is_an_error_not_a_hang():
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
+
+
+def _front_end_output(frontend_class, sequence, n: int, known: np.ndarray):
+    cfg = resolve_deskew(Config(), sequence.motion_compensated)
+    with frontend_class(cfg, sequence, n, known) as frontend:
+        submaps = [pending.build() for pending in frontend.submaps()]
+        return frontend.result.poses, submaps
+
+
+@pytest.mark.parametrize("known_scans", [0, 25])
+def test_in_process_front_end_gives_the_same_bytes(simulated_dir, known_scans):
+    """Same poses, windows and fused submaps, from scratch and resuming from 25 known poses; with
+    deskewing on (simulated scans are raw sweeps), so the motion of every scan is in it too."""
+    sequence = KittiSequence(simulated_dir)
+    n = len(sequence)
+    known = np.zeros((0, 4, 4))
+    if known_scans:
+        known = _front_end_output(InlineFrontend, sequence, known_scans, known)[0]
+    poses_a, submaps_a = _front_end_output(Frontend, sequence, n, known)
+    poses_b, submaps_b = _front_end_output(InlineFrontend, sequence, n, known)
+    assert poses_a.shape == (n, 4, 4) and len(submaps_a) >= 2
+    assert poses_a.tobytes() == poses_b.tobytes()
+    assert [s.id for s in submaps_a] == [s.id for s in submaps_b]
+    for a, b in zip(submaps_a, submaps_b):
+        assert a.scan_ids.tolist() == b.scan_ids.tolist()
+        assert a.pose.tobytes() == b.pose.tobytes()
+        assert a.points.tobytes() == b.points.tobytes() and a.labels.tobytes() == b.labels.tobytes()

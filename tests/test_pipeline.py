@@ -319,7 +319,8 @@ def test_drift_sweep_on_tiny(run_dir, tiny, weights, tmp_path):
 
 
 def test_map_rebuilds_a_run_made_from_the_python_api(tiny, weights, tmp_path):
-    """A run written by the library (no command line) is a finished run folder ``map`` can use."""
+    """A run written by the library (no command line) is a finished run folder ``map`` can use; the
+    run uses the in-process front-end, so the pipeline is exercised with it too."""
     script = tmp_path / "slam.py"
     out = tmp_path / "api_run"
     script.write_text(
@@ -331,7 +332,7 @@ def test_map_rebuilds_a_run_made_from_the_python_api(tiny, weights, tmp_path):
         "cfg = Config()\n"
         f"cfg.model.weights = {str(weights)!r}\n"
         f"seq = open_sequence({str(tiny)!r})\n"
-        f"r = SlamPipeline(cfg).run(seq, max_scans=25)\n"
+        f"r = SlamPipeline(cfg, processes=False).run(seq, max_scans=25)\n"
         f"write_outputs(Path({str(out)!r}), r, r.config, seq, write_map=False)\n"
     )
     res = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=900)

@@ -336,44 +336,52 @@ class PoseGraph:
         return np.array([self._loop_factor(loop, robust=False).error(self._estimate) for loop in loops])
 
     def verify_loops(self) -> list[LoopClosure]:
-        """Re-solve the whole graph with graduated non-convexity (gtsam's GncLMOptimizer, truncated
-        least squares by default; prior and odometry as known inliers, loops with their plain
-        Gaussian noise) and remove the loops whose weight falls to zero. iSAM2 restarts from the
-        GNC solution. Returns the removed loops.
-
-        When more than ``cfg.gnc_gate_min_loops`` loops await verification at once, loops whose cost
-        at the current estimate exceeds ``cfg.gnc_gate_factor`` times the inlier threshold are
-        set aside before GNC: each random long-range loop left in the graph adds fill-in to every
-        GNC step, and a batch of them makes GNC's dozens of solves prohibitively slow. A set-aside
-        loop that the verified solution satisfies (TLS's inlier test) comes back; the others count
-        as removed. A few new loops (the incremental case) always go to GNC, however far the map
-        has drifted since they were last consistent with it."""
+        """Re-solve the whole graph with graduated non-convexity and remove the loops whose weight
+        falls to zero; iSAM2 restarts from the GNC solution. Returns the removed loops. Three steps:
+        ``_gate`` (a large batch's far-off loops set aside), ``_solve_gnc`` (GNC over the rest),
+        ``_readmit`` (set-aside loops the verified solution satisfies come back)."""
         if self._pending_slots or self._pending_removals:
             self._update(verify=False)
         unverified, self._unverified = self._unverified, set()
         if not self._loops:
             return []
-        gated: list[LoopClosure] = []
         threshold = 0.5 * _chi2inv(self.cfg.gnc_inlier_probability, 6)
-        if len(unverified) > self.cfg.gnc_gate_min_loops:
-            candidates = [self._loops[h] for h in unverified if h in self._loops]
-            costs = self.loop_costs(candidates)
-            for loop, cost in zip(candidates, costs, strict=True):
-                if cost > self.cfg.gnc_gate_factor * threshold:
-                    gated.append(self._loops.pop(loop.handle))
-                    self._loop_slots.pop(loop.handle, None)
-        graph = gtsam.NonlinearFactorGraph()
-        for factor in self._fixed:
-            graph.add(factor)
-        handles = list(self._loops)
-        for h in handles:
-            graph.add(self._loop_factor(self._loops[h], robust=False))
-        if not handles:
+        gated = self._gate(unverified, threshold)
+        if self._loops:
+            solution, removed = self._solve_gnc(threshold)
+            removed += self._readmit(gated, solution, threshold)
+        else:  # every loop gated: nothing verified to readmit them by
+            solution, removed = self._estimate, gated
             for loop in gated:
                 loop.weight, loop.status = 0.0, REMOVED_GNC
-            self._rebuild(self._estimate)
-            self._removed.extend(gated)
-            return gated
+        self._rebuild(solution)
+        self._removed.extend(removed)
+        return removed
+
+    def _gate(self, unverified: set[int], threshold: float) -> list[LoopClosure]:
+        """When more than ``cfg.gnc_gate_min_loops`` loops await verification at once, take out those
+        whose cost at the current estimate exceeds ``cfg.gnc_gate_factor`` times the inlier
+        threshold. Each random long-range loop left in the graph adds fill-in to every GNC step, and
+        a batch of them makes GNC's dozens of solves prohibitively slow. A few new loops (the
+        incremental case) always go to GNC, however far the map has drifted since they were last
+        consistent with it."""
+        if len(unverified) <= self.cfg.gnc_gate_min_loops:
+            return []
+        candidates = [self._loops[h] for h in unverified if h in self._loops]
+        costs = self.loop_costs(candidates)
+        limit = self.cfg.gnc_gate_factor * threshold
+        gated = [loop for loop, cost in zip(candidates, costs, strict=True) if cost > limit]
+        for loop in gated:
+            del self._loops[loop.handle]
+            self._loop_slots.pop(loop.handle, None)
+        return gated
+
+    def _solve_gnc(self, threshold: float) -> tuple[gtsam.Values, list[LoopClosure]]:
+        """gtsam's GncLMOptimizer over the live graph (truncated least squares by default; prior and
+        odometry as known inliers, loops with their plain Gaussian noise): the solution, and the
+        loops whose weight fell below ``cfg.gnc_weight_threshold``, taken out."""
+        graph = self.factor_graph(robust=False)
+        handles = list(self._loops)
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(self.cfg.gnc_inner_iterations)
         params = gtsam.GncLMParams(lm)
@@ -381,8 +389,7 @@ class PoseGraph:
         params.setKnownInliers(list(range(len(self._fixed))))
         if self.cfg.gnc_max_iterations != 100:  # gtsam's default; it warns on any change
             params.setMaxIterations(self.cfg.gnc_max_iterations)
-        # See BackendConfig.gnc_start.
-        start = self._estimate
+        start = self._estimate  # see BackendConfig.gnc_start
         if self.cfg.gnc_start == "least_squares":
             start = gtsam.LevenbergMarquardtOptimizer(graph, start, lm).optimize()
         optimizer = gtsam.GncLMOptimizer(graph, start, params)
@@ -392,21 +399,28 @@ class PoseGraph:
         removed: list[LoopClosure] = []
         for h, w in zip(handles, weights, strict=True):
             self._loops[h].weight = float(w)
-            if w < 0.5:
+            if w < self.cfg.gnc_weight_threshold:
                 self._loops[h].status = REMOVED_GNC
                 removed.append(self._loops.pop(h))
                 self._loop_slots.pop(h, None)
-        if gated:
-            costs = np.array([self._loop_factor(loop, robust=False).error(solution) for loop in gated])
-            for loop, cost in zip(gated, costs, strict=True):
-                if cost <= threshold:
-                    loop.weight = 1.0
-                    self._loops[loop.handle] = loop
-                else:
-                    loop.weight, loop.status = 0.0, REMOVED_GNC
-                    removed.append(loop)
-        self._rebuild(solution)
-        self._removed.extend(removed)
+        return solution, removed
+
+    def _readmit(
+        self, gated: list[LoopClosure], solution: gtsam.Values, threshold: float
+    ) -> list[LoopClosure]:
+        """Gated loops that ``solution`` satisfies (TLS's inlier test) come back; the others are
+        removed (returned)."""
+        removed: list[LoopClosure] = []
+        if not gated:
+            return removed
+        costs = np.array([self._loop_factor(loop, robust=False).error(solution) for loop in gated])
+        for loop, cost in zip(gated, costs, strict=True):
+            if cost <= threshold:
+                loop.weight = 1.0
+                self._loops[loop.handle] = loop
+            else:
+                loop.weight, loop.status = 0.0, REMOVED_GNC
+                removed.append(loop)
         return removed
 
     def _rebuild(self, values: gtsam.Values) -> None:
