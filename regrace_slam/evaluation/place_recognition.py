@@ -50,7 +50,7 @@ def revisit_exists(
     d_tp: float,
     time_exclusion_s: float,
 ) -> np.ndarray:
-    """(Q,) bool: whether some submap at least ``time_exclusion_s`` older lies within ``d_tp``."""
+    """(Q,) bool: whether some other submap at least ``time_exclusion_s`` older lies within ``d_tp``."""
     positions = np.asarray(positions, dtype=np.float64)
     timestamps = np.asarray(timestamps, dtype=np.float64)
     query_indices = np.asarray(query_indices, dtype=np.int64)
@@ -60,10 +60,26 @@ def revisit_exists(
         cKDTree(positions), d_tp, output_type="ndarray"
     )
     q, d = near["i"], near["j"]
-    old = timestamps[d] <= timestamps[query_indices[q]] - time_exclusion_s
+    old = (timestamps[d] <= timestamps[query_indices[q]] - time_exclusion_s) & (d != query_indices[q])
     out = np.zeros(query_indices.size, dtype=bool)
     out[q[old]] = True
     return out
+
+
+def candidate_distances(positions: np.ndarray, query_indices: np.ndarray, ranked: np.ndarray) -> np.ndarray:
+    """(Q, k) distance from each query to each of its ranked candidates (rows; -1 pads: inf)."""
+    positions = np.asarray(positions, dtype=np.float64)
+    valid = ranked >= 0
+    gap = positions[np.where(valid, ranked, 0)] - positions[query_indices][:, None, :]
+    return np.where(valid, np.linalg.norm(gap, axis=-1), np.inf)
+
+
+def recall_at_k(hit: np.ndarray, has_revisit: np.ndarray, k: int) -> float | None:
+    """Recall@k: the fraction of revisit queries with a hit (a candidate within d_tp, ``hit`` (Q, K)
+    best first) among their k best; None without revisit queries."""
+    if not has_revisit.any():
+        return None
+    return float(hit[has_revisit, :k].any(axis=1).mean())
 
 
 def evaluate_place_recognition(
@@ -95,16 +111,10 @@ def evaluate_place_recognition(
     n_q = len(query_indices)
 
     has_revisit = revisit_exists(positions, timestamps, query_indices, d_tp, time_exclusion_s)
-    valid = ranked >= 0
-    cand_dist = np.where(
-        valid,
-        np.linalg.norm(positions[np.where(valid, ranked, 0)] - positions[query_indices][:, None, :], axis=-1),
-        np.inf,
-    )
+    cand_dist = candidate_distances(positions, query_indices, ranked)
     hit = cand_dist <= d_tp
     n_rev = int(has_revisit.sum())
-    r1 = float(hit[has_revisit, 0].mean()) if n_rev else None
-    r5 = float(hit[has_revisit, :5].any(axis=1).mean()) if n_rev else None
+    r1, r5 = recall_at_k(hit, has_revisit, 1), recall_at_k(hit, has_revisit, 5)
 
     tp_if_pos = hit[:, 0]
     fp_if_pos = cand_dist[:, 0] > d_fp

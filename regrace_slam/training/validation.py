@@ -1,14 +1,16 @@
-"""Place-recognition recall on a held-out sequence (the REGRACE / LoGG3D-Net protocol, DESIGN.md 5).
+"""Place-recognition recall on a held-out sequence (the REGRACE / LoGG3D-Net protocol, DESIGN.md 5),
+from the global descriptors alone: each query's candidates are the database submaps in descriptor
+order (L2), scored with the evaluation's own Recall@k (``evaluation.place_recognition``), in XY.
 
-For each query in time order the database is every submap at least ``exclusion_s`` older; a query
-counts when some database submap lies within ``positive_m`` (XY), and is a hit at k when one of its k
-nearest descriptors (L2) does."""
+For each query in time order the database is every submap at least ``exclusion_s`` older."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import numpy as np
+
+from regrace_slam.evaluation.place_recognition import candidate_distances, recall_at_k, revisit_exists
 
 
 def place_recognition_recall(
@@ -19,22 +21,22 @@ def place_recognition_recall(
     exclusion_s: float = 30.0,
     ks: Sequence[int] = (1, 5),
 ) -> dict[str, float]:
-    """{"recall@k": fraction of revisit queries hit within the top k, ..., "queries": revisit count}."""
+    """{"recall@k": fraction of revisit queries hit within the top k (nan without any), ...,
+    "queries": revisit count}."""
     desc = np.asarray(descriptors, np.float64)
     xy = np.asarray(positions, np.float64)[:, :2]
     t = np.asarray(timestamps, np.float64)
-    d_place = np.linalg.norm(xy[:, None] - xy[None, :], axis=-1)
     sq = (desc**2).sum(1)
     d_desc = np.sqrt(np.maximum(sq[:, None] + sq[None, :] - 2 * desc @ desc.T, 0.0))
     database = (t[None, :] <= t[:, None] - exclusion_s) & ~np.eye(len(t), dtype=bool)
-    revisit = (database & (d_place <= positive_m)).any(1)
-    out: dict[str, float] = {"queries": float(revisit.sum())}
-    masked = np.where(database, d_desc, np.inf)[revisit]
-    order = np.argsort(masked, axis=1, kind="stable")
+    masked = np.where(database, d_desc, np.inf)
+    order = np.argsort(masked, axis=1, kind="stable")[:, : max(ks)]
+    ranked = np.where(np.take_along_axis(masked, order, axis=1) < np.inf, order, -1)
+    queries = np.arange(len(t))
+    has_revisit = revisit_exists(xy, t, queries, positive_m, exclusion_s)
+    hit = candidate_distances(xy, queries, ranked) <= positive_m
+    out: dict[str, float] = {"queries": float(has_revisit.sum())}
     for k in ks:
-        top = order[:, :k]
-        valid = np.take_along_axis(masked, top, axis=1) < np.inf
-        close = np.take_along_axis(d_place[revisit], top, axis=1) <= positive_m
-        hits = (close & valid).any(1)
-        out[f"recall@{k}"] = float(hits.mean()) if revisit.any() else float("nan")
+        recall = recall_at_k(hit, has_revisit, k)
+        out[f"recall@{k}"] = float("nan") if recall is None else recall
     return out

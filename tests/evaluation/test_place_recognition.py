@@ -1,7 +1,11 @@
 import numpy as np
 import pytest
 
-from regrace_slam.evaluation.place_recognition import evaluate_place_recognition, plot_precision_recall
+from regrace_slam.evaluation.place_recognition import (
+    evaluate_place_recognition,
+    plot_precision_recall,
+    revisit_exists,
+)
 
 # Rows 0-3: old submaps. Rows 4-7 and 9: queries. Row 8 lies 0.5 m from query 7 but is too recent.
 X = np.array([0.0, 10.0, 50.0, 100.0, 1.0, 11.0, 60.0, 200.0, 200.5, 99.0])
@@ -93,3 +97,11 @@ def test_without_revisit_queries_recall_and_f1max_are_not_available():
     )
     assert m.counts["revisit_queries"] == 0 and m.counts["queries"] == 2
     assert m.recall_at_1 is None and m.recall_at_5 is None and m.f1_max is None
+
+
+def test_a_query_is_not_its_own_revisit():
+    """With no time exclusion a submap is still not a revisit of itself; another one at the same
+    place is."""
+    positions = np.array([[0.0, 0.0], [50.0, 0.0], [50.5, 0.0]])
+    times = np.array([0.0, 10.0, 20.0])
+    assert revisit_exists(positions, times, np.array([0, 1, 2]), 3.0, 0.0).tolist() == [False, False, True]
