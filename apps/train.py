@@ -8,9 +8,7 @@ validation numbers, untrained and trained).
 
 from __future__ import annotations
 
-import json
 import sys
-import time
 from pathlib import Path
 
 import typer
@@ -41,17 +39,42 @@ def _epoch_line(log: dict) -> str:
     )
 
 
-def _write_weights(trainer, metadata: dict, console: Console) -> None:
-    from regrace_slam.io.atomic import atomic_write_text
+class _RichProgress:
+    """The training run's progress as rich bars and one line per epoch."""
 
-    weights = trainer.export(metadata=metadata)
-    atomic_write_text(weights.with_suffix(".json"), json.dumps(metadata, indent=2, default=float) + "\n")
-    u, t = trainer.untrained or {}, metadata["validation_trained"] or {}
-    console.print(
-        f"wrote {weights}: val R@1 untrained {u.get('recall@1', float('nan')):.3f} -> trained "
-        f"{t.get('recall@1', float('nan')):.3f} (epoch {metadata['exported_epoch']})",
-        highlight=False,
-    )
+    def __init__(self, console: Console, bar: Progress):
+        self.console, self.bar = console, bar
+        self.task = bar.add_task("objects (sequences)", total=None, info="")
+        self.epochs = self.batches = None
+
+    def cached(self, done: int, total: int) -> None:
+        self.bar.update(self.task, completed=done, total=total)
+
+    def datasets(self, train_submaps: int, train_sequences: int, val_submaps: int, seconds: float) -> None:
+        self.console.print(
+            f"training on {train_submaps} submaps of {train_sequences} sequence(s), validating on "
+            f"{val_submaps} submaps (objects ready in {seconds:.0f} s)",
+            highlight=False,
+        )
+        self.bar.update(self.task, visible=False)
+        self.task = self.bar.add_task("load objects", total=train_submaps + val_submaps, info="")
+
+    def loaded(self, submaps: int, total: int) -> None:
+        self.bar.advance(self.task, submaps)
+
+    def started(self, total_epochs: int, resumed_from: Path | None) -> None:
+        self.bar.update(self.task, visible=False)
+        if resumed_from is not None:
+            self.console.print(f"resuming from {resumed_from}", highlight=False)
+        self.epochs = self.bar.add_task("epochs", total=total_epochs, info="")
+        self.batches = self.bar.add_task("batches", total=None, info="")
+
+    def batch(self, index: int, batches: int, loss: float) -> None:
+        self.bar.update(self.batches, completed=index + 1, total=batches, info=f"loss {loss:.3f}")
+
+    def epoch(self, log: dict) -> None:
+        self.bar.update(self.epochs, completed=log["epoch"], info=_epoch_info(log))
+        self.console.print(_epoch_line(log), highlight=False)
 
 
 def register(app: typer.Typer) -> None:
@@ -82,70 +105,27 @@ def register(app: typer.Typer) -> None:
         """Train the descriptor network with batch-hard triplet + similarity BCE; validate every epoch."""
         import torch
 
-        from regrace_slam.config import load_config, with_overrides
-        from regrace_slam.io.atomic import output_folder
+        from regrace_slam.config import Config, load_config, with_overrides
         from regrace_slam.model.presets import cpu_config as make_cpu_config
-        from regrace_slam.training.cache import build_caches
-        from regrace_slam.training.dataset import PlaceSet
-        from regrace_slam.training.provenance import (
-            git_revision,
-            provenance_command,
-            split_sequences,
-            training_record,
-        )
-        from regrace_slam.training.trainer import Trainer
+        from regrace_slam.training.job import train_network
+        from regrace_slam.training.provenance import git_revision, provenance_command, split_sequences
 
         command = provenance_command(sys.argv[1:], out)
         revision = git_revision()  # the code that trains, not whatever is checked out at the end
         train_dirs, val_dir = split_sequences(list(sequences), val)
-        cfg = load_config(config)
-        if cpu_config:
-            cfg = make_cpu_config(cfg)
+        cfg = load_config(config, base=make_cpu_config(Config()) if cpu_config else None)  # the file wins
         cfg = with_overrides(cfg, {"training.epochs": epochs, "training.refine_epochs": refine_epochs})
-        output_folder(out)
         if threads:
             torch.set_num_threads(threads)
-        cache_root = cache or out / "cache"
         console = Console(stderr=True)
-        start = time.perf_counter()
-
         with _progress(console) as bar:
-            task = bar.add_task("objects (sequences)", total=len(train_dirs) + 1, info="")
-            cached = build_caches(
-                [*train_dirs, val_dir], cache_root, cfg, workers, address, lambda k, r: bar.advance(task)
-            )
-        prep_seconds = time.perf_counter() - start
-        train_set = PlaceSet.from_cached(cached[:-1], cfg.model.points_per_object)
-        val_set = PlaceSet.from_cached(cached[-1:], cfg.model.points_per_object)
+            result = train_network(
+                train_dirs, val_dir, out, cfg, command, revision, resume, device, cache, workers, address,
+                progress=_RichProgress(console, bar),
+            )  # fmt: skip
+        u, t = result.untrained or {}, result.trained or {}
         console.print(
-            f"training on {len(train_set)} submaps of {len(train_dirs)} sequence(s), "
-            f"validating on {len(val_set)} submaps of {val_dir} (objects ready in {prep_seconds:.0f} s)",
+            f"wrote {result.path}: val R@1 untrained {u.get('recall@1', float('nan')):.3f} -> trained "
+            f"{t.get('recall@1', float('nan')):.3f} (epoch {result.metadata['exported_epoch']})",
             highlight=False,
         )
-        trainer = Trainer(cfg, train_set, val_set, out, device=device)
-
-        with _progress(console) as bar:
-            task = bar.add_task("load objects", total=len(train_set) + len(val_set), info="")
-            train_set.load_all(lambda n: bar.advance(task, n))
-            val_set.load_all(lambda n: bar.advance(task, n))
-            bar.update(task, visible=False)
-            epoch_task = bar.add_task("epochs", total=trainer.total_epochs, info="")
-            batch_task = bar.add_task("batches", total=None, info="")
-
-            def on_batch(b: int, n: int, loss: float) -> None:
-                bar.update(batch_task, completed=b + 1, total=n, info=f"loss {loss:.3f}")
-
-            def on_epoch(log: dict) -> None:
-                bar.update(epoch_task, completed=log["epoch"], info=_epoch_info(log))
-                console.print(_epoch_line(log), highlight=False)
-
-            if resume and (out / "checkpoint.pt").is_file():
-                console.print(f"resuming from {out / 'checkpoint.pt'}", highlight=False)
-            trainer.fit(resume=resume, on_batch=on_batch, on_epoch=on_epoch)
-            bar.update(epoch_task, completed=trainer.epoch)
-
-        metadata = training_record(
-            command, revision, train_dirs, val_dir, out, cfg, trainer, len(train_set), len(val_set),
-            time.perf_counter() - start, device, torch.get_num_threads(),
-        )
-        _write_weights(trainer, metadata, console)

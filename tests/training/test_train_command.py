@@ -69,3 +69,33 @@ def test_provenance_names_paths_relative_to_the_training_folder(tmp_path):
         "regrace-slam train ../../a/sequences/00 --val ../../b/sequences/00 --out . --epochs 5"
     )
     assert sequence_info(a, out)["path"] == "../../a/sequences/00"
+
+
+def test_a_training_run_writes_weights_that_load(tmp_path, simulated_dir):
+    """The whole command on two halves of a simulated drive: caches, one epoch, the exported
+    weights (which the pipeline then loads) and their provenance."""
+    import json
+
+    from regrace_slam.config import Config
+    from regrace_slam.model.weights import load_model
+    from tests.conftest import simulated_sequence
+
+    train = simulated_sequence(tmp_path / "a", list(range(0, 30)), simulated_dir)
+    val = simulated_sequence(tmp_path / "b", list(range(25, 40)), simulated_dir)
+    config = tmp_path / "train.yaml"
+    # Submaps close enough to be positives, and positives along the drive (it has no revisit).
+    config.write_text("training: {submap_stride_m: 2.0, positive_min_gap_s: 0.0, batch_pairs: 2}\n")
+    out = tmp_path / "out"
+    run = subprocess.run(
+        [sys.executable, "-m", "apps.cli", "train", str(train), str(val), "--out", str(out), "--epochs", "1",
+         "--refine-epochs", "0", "--cpu-config", "--workers", "1", "--config", str(config)],
+        capture_output=True, text=True, timeout=1200, cwd=Path(__file__).resolve().parents[2],
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    meta = json.loads((out / "regrace_weights.json").read_text())
+    assert meta["train_submaps"] > 0 and meta["validation_submaps"] > 0
+    assert meta["command"].startswith("regrace-slam train ") and str(tmp_path) not in meta["command"]
+    assert len(json.loads((out / "history.json").read_text())["epochs"]) == 1
+    cfg = Config()
+    cfg.model.weights = str(out / "regrace_weights.pt")
+    assert load_model(cfg.model) is not None
