@@ -11,6 +11,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
+from regrace_slam.geometry import rotation_angles
 from regrace_slam.submaps import Submap
 
 _EPS = 1e-9
@@ -39,8 +40,7 @@ def _so3_coefficients(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
 def se3_log(T: np.ndarray) -> np.ndarray:
     """(K, 4, 4) -> (K, 6) twists (rho, omega): translation part first, rotation vector last."""
     R, t = T[:, :3, :3], T[:, :3, 3]
-    cos = np.clip(0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0), -1.0, 1.0)
-    theta = np.arccos(cos)
+    theta = rotation_angles(R)  # atan2: full precision at the small angles of most corrections
     vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
     A, B, _ = _so3_coefficients(theta)
     omega = vee / (2.0 * A[:, None])

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from regrace_slam.evaluation.trajectory import pose_errors
 from regrace_slam.plots import save_figure
 
 
@@ -28,12 +29,8 @@ class RegistrationMetrics:
 
 def relative_errors(estimated: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and rotation (deg) of inv(truth) @ estimated, for (N, 4, 4) stacks."""
-    est = np.asarray(estimated, dtype=np.float64).reshape(-1, 4, 4)
-    gt = np.asarray(truth, dtype=np.float64).reshape(-1, 4, 4)
-    err = np.linalg.inv(gt) @ est
-    rte = np.linalg.norm(err[:, :3, 3], axis=1)
-    cos = np.clip((np.trace(err[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return rte, np.degrees(np.arccos(cos))
+    rte, rre = pose_errors(np.reshape(estimated, (-1, 4, 4)), np.reshape(truth, (-1, 4, 4)))
+    return rte, np.degrees(rre)
 
 
 def summarize_registration(

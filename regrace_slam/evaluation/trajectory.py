@@ -102,11 +102,17 @@ class RelativePoseErrors:
         return float(np.sqrt(np.mean(self.rotation_deg**2)))
 
 
+def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m) and rotation angle (rad) of the error inv(truth) @ estimate of (..., 4, 4)
+    poses: the one formula behind every relative pose error (trajectory, loop, registration)."""
+    error = rigid_inverse(np.asarray(truth, dtype=np.float64)) @ np.asarray(estimate, dtype=np.float64)
+    return np.linalg.norm(error[..., :3, 3], axis=-1), rotation_angles(error[..., :3, :3])
+
+
 def relative_errors(est: np.ndarray, gt: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and rotation (rad) of inv(gt_rel) @ est_rel for each index pair (i, j)."""
     i, j = pairs[:, 0], pairs[:, 1]
-    error = rigid_inverse(_relative(gt, i, j)) @ _relative(est, i, j)
-    return np.linalg.norm(error[:, :3, 3], axis=1), rotation_angles(error[:, :3, :3])
+    return pose_errors(_relative(est, i, j), _relative(gt, i, j))
 
 
 def rpe(est: np.ndarray, gt: np.ndarray, delta: int = 1, all_pairs: bool = False) -> RelativePoseErrors:

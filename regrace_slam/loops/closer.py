@@ -14,7 +14,7 @@ import numpy as np
 
 from regrace_slam.backend import LoopClosure, PoseGraph
 from regrace_slam.config import BackendConfig, LoopConfig, RegistrationConfig
-from regrace_slam.geometry import rotation_angle_deg
+from regrace_slam.evaluation.trajectory import pose_errors
 from regrace_slam.loops.detector import LoopDetection, LoopDetector
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.types import SubmapObjects
@@ -27,8 +27,8 @@ TRUE_LOOP_DEG = 5.0
 
 def loop_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """(RTE m, RRE deg) of an estimated relative pose against the true one."""
-    err = np.linalg.inv(truth) @ estimate
-    return float(np.linalg.norm(err[:3, 3])), rotation_angle_deg(err[:3, :3])
+    rte, rre = pose_errors(estimate, truth)
+    return float(rte), float(np.degrees(rre))
 
 
 @dataclass

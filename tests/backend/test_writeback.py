@@ -100,3 +100,13 @@ def test_write_back_sets_submap_poses():
     np.testing.assert_allclose(submaps[0].pose, optimized[0])
     np.testing.assert_allclose(submaps[1].pose, np.eye(4))
     np.testing.assert_allclose(submaps[2].pose, optimized[2])
+
+
+def test_log_keeps_small_rotations():
+    """A correction of a few nanoradians (most corrections between neighbouring anchors are small)
+    comes back with its angle, where the acos of the trace would round it to 0 or 1.5e-8."""
+    angle = 3e-9
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]]
+    xi = se3_log(T[None])[0]
+    np.testing.assert_allclose(xi[3:], [0.0, 0.0, angle], rtol=1e-6, atol=1e-18)
