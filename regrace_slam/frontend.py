@@ -1,23 +1,22 @@
 """The SLAM front-end: scans -> KISS-ICP odometry -> submap windows, in processes of their own.
 
 KISS-ICP's Python bindings hold the GIL while they register a scan, so a thread running odometry
-stalls every other Python thread (measured here: a second thread got a quarter of a core while ICP
-ran). Separate processes give the loop stages the other core for real. Registration is the run's
-critical path, so whatever of the odometry does not depend on its state runs ahead of it in a reader
-process: reading each scan (with its elevation correction), KISS-ICP's range filter and voxel grids.
-The front-end deskews and registers each scan and sends its pose and the windows it closed over a
-bounded queue; the reader sends what fusion needs of each scan straight to the loop stages (a
-megabyte and more that the front-end then neither receives nor sends on). They pre-aggregate the
-scans into voxels, assemble the windows and consume them in order, so results do not depend on
-timing.
+stalls every other Python thread. Separate processes give the loop stages the other core for real.
+Registration is the run's critical path, so whatever of the odometry does not depend on its state
+runs ahead of it in a reader process: reading each scan (with its elevation correction), KISS-ICP's
+range filter and voxel grids. The front-end deskews and registers each scan and sends its pose and
+the windows it closed over a bounded queue; the reader sends what fusion needs of each scan straight
+to the loop stages (a megabyte and more that the front-end then neither receives nor sends on). They
+pre-aggregate the scans into voxels, assemble the windows and consume them in order, so results do
+not depend on timing. ``InlineFrontend`` does the same work in the calling thread.
 
 Registration sets the pace, so everything else runs at a lower CPU priority (``BACKGROUND_NICE``): the
 reader and the thread that runs the loop stages. KISS-ICP splits each ICP iteration over both cores
 and waits for the slower half; at equal priority the other processes keep preempting one of its
-threads, and it then spends its time waiting instead of registering (on the simulated KITTI-00
-route, 6-10 % more CPU for the same poses, in paired runs of 300-600 scans). Deprioritized, they
-take the cores while ICP is between iterations or waiting for a scan, and the queues absorb the
-difference.
+threads, and it then spends its time waiting instead of registering. Deprioritized, they take
+the cores while ICP is between iterations or waiting for a scan, and the queues absorb the
+difference. benchmarks/bench_pipeline.py measures the stages and the whole; docs/speed.md has the
+figures.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Process settings for the numeric work: thread-pool limits and the allocator.
 
-On a small, busy machine the thread pools of torch and OpenBLAS run many times slower than one
-thread (measured here: a submap fusion 3x); the pipeline's own stage threads are the
-parallelism."""
+On a small, busy machine the thread pools of torch and OpenBLAS spend their time waiting for each
+other and run slower than one thread; the pipeline's own processes and stage threads are the
+parallelism (benchmarks/bench_pipeline.py, docs/speed.md)."""
 
 from __future__ import annotations
 
@@ -26,10 +26,10 @@ _M_MMAP_THRESHOLD = -3
 def reuse_freed_memory() -> bool:
     """Let glibc keep freed memory for the next allocation instead of returning it to the kernel.
 
-    Every stage makes short-lived arrays of a scan's size (1-10 MB). By default glibc maps each
-    afresh and unmaps it when freed, so each use page-faults it in again: deskewing a scan ran 2x
-    slower for it, voxel aggregation 1.4x. Memory freed stays with the process (its peak RSS is
-    unchanged). Returns False where the C library is not glibc (nothing changed)."""
+    Every stage makes short-lived arrays of a scan's size (megabytes). By default glibc maps each
+    afresh and unmaps it when freed, so each use page-faults it in again, which deskewing and voxel
+    aggregation pay on every scan (benchmarks/bench_pipeline.py). Memory freed stays with the
+    process (its peak RSS is unchanged). Returns False where the C library is not glibc (nothing changed)."""
     if not sys.platform.startswith("linux"):
         return False
     try:

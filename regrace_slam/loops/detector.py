@@ -8,11 +8,12 @@ in one batch.
 
 Matching (``LoopConfig.matching``): the reference's mutual nearest neighbours with random RANSAC
 samples, or, the default, each object's k nearest objects of its class in both directions with the
-compatibility-guided model search. Measured on a held-out simulated town (DESIGN.md section 5
-protocols): mutual matches hold the right counterpart for 1-2 objects of a revisit on average and
-RANSAC then registers 16-19 % of the pairs within 20 m; the k = 2 matches hold it for ~8 objects,
-and the guided search registers ~94 % and raises the consistency variant's F1max at 3 m from 0.77
-to 0.89 (README, "Loop closure: object matching").
+compatibility-guided model search. Mutual matches between two visits often hold the right
+counterpart for only a few objects, too few for random samples to find the model; k matches per
+object in both directions hold it for most objects, and the guided search scores each hypothesis by
+the matches compatible with it. ``regrace-slam evaluate registration`` and ``evaluate
+place-recognition``, with ``loops.matching`` set in ``--config``, measure both on a sequence;
+docs/loop-closure.md has the figures.
 """
 
 from __future__ import annotations

@@ -130,8 +130,8 @@ def _cells_near_other_components(cell_keys: np.ndarray, comp: np.ndarray, reach_
 
     Blocks of ``reach_cells`` cells a side hold every such neighbour in the block's 27-block
     neighbourhood, so a block whose neighbourhood holds one component only is left out whole. Most
-    of a submap's cells are inside one object, far from any other. On four submaps of the simulated
-    KITTI-00 route this and the neighbour links cut the cells searched 3.4x and the pairs found 5.3x."""
+    of a submap's cells are inside one object, far from any other, so most cells and pairs are never
+    searched (benchmarks/bench_objects.py times the clustering with and without)."""
     mask = (1 << KEY_BITS) - 1
     size = max(reach_cells, 1)
     # One block of margin so that the -1 neighbours of block 0 still have a key.

@@ -7,10 +7,9 @@ and pruned: points are cut, in Morton order, into buckets of ``BUCKET`` points a
 ``GROUP`` buckets, each with its bounding box and the largest distance of its points to their nearest
 sample. A new sample cannot bring any point of a box closer than the box itself is, so a box farther
 from it than its largest distance is skipped whole: after the first samples, a sample updates only
-the few buckets around it. On 15 submaps of the simulated KITTI-00 route, 33 ms a submap where
-open3d's full pass per sample took 164 ms, with the same samples; twice as fast on uniform random
-boxes (benchmarks/bench_objects.py). fpsample's tree-accelerated variants start from a point of their
-own choosing.
+the few buckets around it, where open3d's pass per sample visits every point
+(benchmarks/bench_objects.py times both, with the same samples). fpsample's tree-accelerated
+variants start from a point of their own choosing.
 
 Exact FPS still costs O(N * P) in the worst case, so objects of more than ``MAX_FPS_RATIO * P`` voxels
 (building facades of 10^5 voxels) are first thinned to every s-th voxel, in voxel order from the first
