@@ -21,10 +21,12 @@ class Section(BaseModel):
 
 
 class InputConfig(Section):
-    # auto: the sequence's own labels when it has them, else the label-free mode.
-    labels: Literal["auto", "gt", "predicted", "none"] = "auto"
-    # Folder (beside velodyne/) with per-scan predicted labels, used by labels=predicted.
-    predicted_dir: str = "predictions"
+    labels: Literal["auto", "gt", "predicted", "none"] = Field(
+        "auto", description="auto: the sequence's own labels when it has them, else the label-free mode"
+    )
+    predicted_dir: str = Field(
+        "predictions", description="folder (beside velodyne/) of predicted labels, for labels=predicted"
+    )
     elevation_correction_deg: float | None = Field(
         None,
         description="added to every point's elevation as a scan is read; unset: 0.205 for KITTI-layout "
@@ -57,18 +59,24 @@ class OdometryConfig(Section):
     min_motion_th: float = Field(0.1, ge=0)
     max_num_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
-    max_num_threads: int = Field(0, ge=0, description="KISS-ICP threads (0: all cores)")
-    # KISS-ICP applies the thread count of the first registration a process creates to every later
-    # one (a static TBB limit): the pipeline's front-end and reader, each a process of its own, get
-    # theirs; a second value in the same process is ignored.
-    # KISS-ICP's thread pool sums in a varying order, so the last bits of its poses change from run
-    # to run (up to 6e-14 m measured), and voxel and cluster boundaries downstream turn that into
-    # different objects and loops. Each pose is snapped to this grid before it enters KISS-ICP's state
-    # or anything else, which removes the difference unless a value falls within that noise of a
-    # grid boundary (odds about 1e-3 per 4,500-scan run). snap_m and snap_rad 0 turn it off, after
-    # which only one thread (max_num_threads 1) keeps runs reproducible.
-    snap_m: float = Field(1e-5, ge=0, description="grid of the odometry's translations (m)")
-    snap_rad: float = Field(1e-7, ge=0, description="grid of the odometry's rotation vectors (rad)")
+    max_num_threads: int = Field(
+        0,
+        ge=0,
+        description="KISS-ICP threads (0: all cores). KISS-ICP applies the count of the first "
+        "registration a process creates to every later one (a static TBB limit): the front-end and "
+        "reader, each a process of its own, get theirs; a second value in one process is ignored",
+    )
+    snap_m: float = Field(
+        1e-5,
+        ge=0,
+        description="grid of the odometry's translations (m). KISS-ICP's thread pool sums in a varying "
+        "order, so the last bits of its poses change from run to run, and voxel and cluster "
+        "boundaries downstream would turn that into other objects and loops. Each pose is snapped to "
+        "this grid before it enters KISS-ICP's state or anything else, which removes the difference "
+        "unless a value falls within that noise of a grid boundary (docs/speed.md). snap_m and "
+        "snap_rad 0 turn it off; then only max_num_threads 1 keeps runs reproducible",
+    )
+    snap_rad: float = Field(1e-7, ge=0, description="grid of the rotation vectors (rad); see snap_m")
 
 
 class SubmapConfig(Section):
@@ -93,14 +101,23 @@ class ObjectConfig(Section):
     excluded_classes: list[int] = [0, 1, 40, 44, 48, 49, 60, 72, 70, 99]
     points_per_object: int = Field(1024, ge=8)
     normal_neighbours: int = Field(32, ge=3)
-    # Normals point away from the object's centre, except on flat objects (RMS thickness under
-    # normal_flat_ratio of the RMS width) and where the tangent plane passes within normal_ambiguous_m
-    # of the centre: there they point towards the submap origin (the sensor).
-    normal_ambiguous_m: float = Field(0.05, ge=0)
-    normal_flat_ratio: float = Field(0.1, ge=0)
-    # Label-free mode: ground removal (a morphological ground surface on a grid), then Euclidean
-    # clustering of the rest, every cluster one object.
-    ground_threshold_m: float = Field(0.25, gt=0, description="ground: points less than this above it")
+    normal_ambiguous_m: float = Field(
+        0.05,
+        ge=0,
+        description="normals point away from the object's centre, except where the tangent plane "
+        "passes within this of the centre (and on flat objects, see normal_flat_ratio): there they "
+        "point towards the submap origin (the sensor)",
+    )
+    normal_flat_ratio: float = Field(
+        0.1, ge=0, description="flat object: RMS thickness under this fraction of its RMS width"
+    )
+    ground_threshold_m: float = Field(
+        0.25,
+        gt=0,
+        description="label-free mode (ground removal on a morphological ground surface, then "
+        "Euclidean clustering of the rest, every cluster one object): ground is the points less "
+        "than this above the surface",
+    )
     ground_cell_m: float = Field(1.0, gt=0, description="grid cell of the ground surface")
     ground_window_m: float = Field(
         8.0, gt=0, description="objects narrower than this are removed from the ground surface"
@@ -202,11 +219,14 @@ class RegistrationConfig(Section):
     target_points_per_object: int = Field(512, ge=1, description="query points per object (ICP target)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="reject: fewer source points matched than this")
     max_rmse_m: float = Field(0.3, gt=0, description="reject: a larger RMSE over the matched points")
-    # Neighbouring points' errors are correlated, so the information matrix counts at most this many
-    # correspondences, each with the noise of the fit's RMSE (floored at information_min_sigma_m).
-    # 50 gives ~2 cm / 0.1 deg standard deviations at a 0.12 m RMSE: the errors measured on real scans.
-    information_max_points: int = Field(50, ge=1)
-    information_min_sigma_m: float = Field(0.05, gt=0)
+    information_max_points: int = Field(
+        50,
+        ge=1,
+        description="neighbouring points' errors are correlated, so a loop's information matrix counts "
+        "at most this many correspondences, each with the noise of the fit's RMSE: at a 0.12 m RMSE "
+        "about 2 cm / 0.1 deg standard deviations, the errors of registration on real scans",
+    )
+    information_min_sigma_m: float = Field(0.05, gt=0, description="floor of that per-point noise (m)")
 
 
 class BackendConfig(Section):
@@ -255,26 +275,35 @@ class BackendConfig(Section):
     consistency_floor_deg: float = Field(
         1.0, gt=0, description="rotation disagreement allowed at zero distance (registration error)"
     )
-    # (roll, pitch, yaw in rad, x, y, z in m): GTSAM's Pose3 order, rotation first. Per edge of one
-    # submap stride (10 m): twice the spread of KISS-ICP's errors over a stride, as measured on the
-    # simulated KITTI-00 route (benchmarks/bench_loop_bound.py prints them for any run with ground
-    # truth): 0.0022, 0.0009, 0.0004 rad and 0.023, 0.016, 0.018 m. A spinning LiDAR pins yaw best and
-    # roll worst (its vertical field of view is narrow), and travel (x) worst of the translations; an
-    # isotropic model spreads a loop's correction into the wrong axes. Much looser sigmas let loops that
-    # are right to within 2 m / 5 deg but off by decimetres pass GNC.
     odometry_sigmas: list[float] = Field(
-        [0.0044, 0.0018, 0.0008, 0.046, 0.032, 0.036], min_length=6, max_length=6
+        [0.0044, 0.0018, 0.0008, 0.046, 0.032, 0.036],
+        min_length=6,
+        max_length=6,
+        description="odometry edge sigmas (roll, pitch, yaw in rad, x, y, z in m: GTSAM's Pose3 "
+        "order) per edge of one submap stride: twice the spread of KISS-ICP's errors over a stride "
+        "(benchmarks/bench_loop_bound.py prints them for any run with ground truth). A spinning "
+        "LiDAR pins yaw best and roll worst (its vertical field of view is narrow), and travel (x) "
+        "worst of the translations; an isotropic model spreads a loop's correction into the wrong "
+        "axes. Much looser sigmas let loops that are right to within 2 m / 5 deg but off by "
+        "decimetres pass GNC",
     )
-    # With scaling on, odometry_sigmas hold for odometry_reference_m of travel and grow with
-    # sqrt(distance / odometry_reference_m) (random-walk drift), never below odometry_min_distance_m.
-    odometry_scale_with_distance: bool = False
+    odometry_scale_with_distance: bool = Field(
+        False,
+        description="odometry_sigmas hold for odometry_reference_m of travel and grow with "
+        "sqrt(distance / odometry_reference_m) (random-walk drift), never below "
+        "odometry_min_distance_m",
+    )
     odometry_reference_m: float = Field(5.0, gt=0)
     odometry_min_distance_m: float = Field(0.5, gt=0)
-    # Kernel on loop factors; its parameter is in whitened units (for DCS: Phi of Agarwal et al. 2013).
-    robust_kernel: Literal["none", "cauchy", "huber", "dcs", "geman_mcclure"] = "dcs"
-    kernel_parameter: float = Field(1.0, gt=0)
-    # Re-solve with GNC after each update that brought new loops and drop loops whose weight is zero.
-    gnc_verification: bool = True
+    robust_kernel: Literal["none", "cauchy", "huber", "dcs", "geman_mcclure"] = Field(
+        "dcs", description="kernel on loop factors"
+    )
+    kernel_parameter: float = Field(
+        1.0, gt=0, description="its parameter, in whitened units (for DCS: Phi of Agarwal et al. 2013)"
+    )
+    gnc_verification: bool = Field(
+        True, description="re-solve with GNC after each update that brought new loops; drop loops of weight 0"
+    )
     gnc_loss: Literal["gm", "tls"] = "tls"
     gnc_start: Literal["least_squares", "estimate"] = Field(
         "least_squares",
@@ -286,18 +315,22 @@ class BackendConfig(Section):
     )
     gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 quantile of an inlier's cost")
     gnc_max_iterations: int = Field(100, ge=1)
-    # A batch of more than gnc_gate_min_loops unverified loops is first gated: loops whose cost at the
-    # current estimate exceeds gnc_gate_factor times the inlier threshold are set aside before GNC
-    # and come back only if the verified solution satisfies them.
-    gnc_gate_min_loops: int = Field(50, ge=0)
-    gnc_gate_factor: float = Field(100.0, gt=1)
+    gnc_gate_min_loops: int = Field(
+        50,
+        ge=0,
+        description="a batch of more unverified loops than this is first gated: loops whose cost at "
+        "the current estimate exceeds gnc_gate_factor times the inlier threshold are set aside "
+        "before GNC and come back only if the verified solution satisfies them",
+    )
+    gnc_gate_factor: float = Field(100.0, gt=1, description="see gnc_gate_min_loops")
     gnc_inner_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations per GNC step")
     gnc_weight_threshold: float = Field(
         0.5, gt=0, lt=1, description="a loop whose GNC weight ends below this is removed (TLS: 0 or 1)"
     )
-    # iSAM2 relinearizes variables whose update exceeds the threshold, every relinearize_skip updates.
-    relinearize_threshold: float = Field(0.1, gt=0)
-    relinearize_skip: int = Field(10, ge=1)
+    relinearize_threshold: float = Field(
+        0.1, gt=0, description="iSAM2 relinearizes variables whose update exceeds this"
+    )
+    relinearize_skip: int = Field(10, ge=1, description="iSAM2 relinearizes every this many updates")
     extra_iterations: int = Field(0, ge=0, description="further iSAM2 iterations after each update")
 
     def drift_sigmas(self, distance_m: float) -> np.ndarray:
