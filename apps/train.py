@@ -8,6 +8,7 @@ validation numbers, untrained and trained).
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -77,6 +78,21 @@ class _RichProgress:
         self.console.print(_epoch_line(log), highlight=False)
 
 
+def _torchrun(nproc: int, argv: list[str]) -> int:
+    """This command again under torchrun with ``nproc`` processes (without --nproc): its exit code.
+    For several machines, run ``torchrun ... -m apps.cli train ...`` on each instead."""
+    import subprocess
+
+    args, skip = [], False
+    for a in argv:
+        if skip or a == "--nproc" or a.startswith("--nproc="):
+            skip = a == "--nproc"
+            continue
+        args.append(a)
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}"]
+    return subprocess.call([*command, "-m", "apps.cli", *args])
+
+
 def register(app: typer.Typer) -> None:
     @app.command("train")
     def train_command(
@@ -101,9 +117,15 @@ def register(app: typer.Typer) -> None:
         address: str = typer.Option(
             None, "--address", help="join this Ray cluster instead (every node must read the data)"
         ),
+        nproc: int = typer.Option(
+            1, "--nproc", min=1, help="data-parallel training processes on this machine (via torchrun)"
+        ),
     ) -> None:
         """Train the descriptor network with batch-hard triplet + similarity BCE; validate every epoch."""
         import torch
+
+        if nproc > 1 and "RANK" not in os.environ:
+            raise typer.Exit(_torchrun(nproc, sys.argv[1:]))
 
         from regrace_slam.config import Config, load_config, with_overrides
         from regrace_slam.model.presets import cpu_config as make_cpu_config
@@ -123,6 +145,8 @@ def register(app: typer.Typer) -> None:
                 train_dirs, val_dir, out, cfg, command, revision, resume, device, cache, workers, address,
                 progress=_RichProgress(console, bar),
             )  # fmt: skip
+        if not result.written:
+            return
         u, t = result.untrained or {}, result.trained or {}
         console.print(
             f"wrote {result.path}: val R@1 untrained {u.get('recall@1', float('nan')):.3f} -> trained "

@@ -1,6 +1,10 @@
 """A whole training run as one call: object caches for every sequence (Ray), the train and
 validation sets, the trainer's epochs, and the exported weights with their provenance JSON. The
-command line only shows its progress; a script gets the same run from ``train_network``."""
+command line only shows its progress; a script gets the same run from ``train_network``.
+
+Started by ``torchrun`` (``regrace-slam train --nproc N``), each process runs this: the first
+builds the caches while the others wait, every one trains on its slice of each batch
+(``training.distributed``), and the first reports and writes the weights."""
 
 from __future__ import annotations
 
@@ -41,6 +45,7 @@ class TrainedWeights:
     metadata: dict  # its provenance (OUT/regrace_weights.json)
     untrained: dict | None  # validation figures before the first epoch
     trained: dict | None  # validation figures of the exported epoch
+    written: bool = True  # False in every process of a distributed run but the first
 
 
 def train_network(
@@ -64,13 +69,17 @@ def train_network(
     run, and the code revision taken before training starts."""
     import torch
 
+    from regrace_slam.training import distributed
     from regrace_slam.training.cache import build_caches
     from regrace_slam.training.dataset import PlaceSet
     from regrace_slam.training.provenance import training_record
     from regrace_slam.training.trainer import Trainer
 
-    progress = progress or TrainingProgress()
-    output_folder(out)
+    distributed.init_from_environment(device)
+    main = distributed.world()[0] == 0
+    progress = (progress or TrainingProgress()) if main else TrainingProgress()
+    if main:
+        output_folder(out)
     start = time.perf_counter()
     sequences = [*train_dirs, val_dir]
     done = [0]
@@ -79,7 +88,11 @@ def train_network(
         done[0] += 1
         progress.cached(done[0], len(sequences))
 
-    cached = build_caches(sequences, cache or out / "cache", cfg, workers, address, on_cached)
+    if main:  # the others read the caches it built
+        cached = build_caches(sequences, cache or out / "cache", cfg, workers, address, on_cached)
+    distributed.barrier()
+    if not main:
+        cached = build_caches(sequences, cache or out / "cache", cfg)
     train_set = PlaceSet.from_cached(cached[:-1], cfg.model.points_per_object)
     val_set = PlaceSet.from_cached(cached[-1:], cfg.model.points_per_object)
     progress.datasets(len(train_set), len(train_dirs), len(val_set), time.perf_counter() - start)
@@ -94,6 +107,9 @@ def train_network(
         command, revision, train_dirs, val_dir, out, cfg, trainer, len(train_set), len(val_set),
         time.perf_counter() - start, device, torch.get_num_threads(),
     )  # fmt: skip
+    metadata["processes"] = trainer.processes
+    if not main:
+        return TrainedWeights(out / "regrace_weights.pt", metadata, None, None, written=False)
     weights = trainer.export(metadata=metadata)
     atomic_write_text(weights.with_suffix(".json"), json.dumps(metadata, indent=2, default=float) + "\n")
     return TrainedWeights(weights, metadata, trainer.untrained, metadata["validation_trained"])

@@ -5,6 +5,9 @@ epochs. Optional refinement stage: the local encoder is frozen (weights and batc
 the graph network and head train on at ``refine_lr``. Every epoch ends with a checkpoint and the
 validation recall on the held-out places. Every random choice of epoch e comes from a generator seeded
 with (seed, e), so a resumed run repeats exactly what an uninterrupted one would have done.
+
+Under torch.distributed (``training.distributed``) every process draws the same batches and takes a
+slice of each; the first process validates and writes the checkpoints, history and weights.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from regrace_slam.model.describe import describe
 from regrace_slam.model.network import RegraceNet, SimilarityHead
 from regrace_slam.model.weights import save_weights
 from regrace_slam.objects.scale import global_scale
+from regrace_slam.training import distributed
 from regrace_slam.training.dataset import PlaceSet, epoch_batches, training_queries
 from regrace_slam.training.losses import batch_hard_triplet_loss, similarity_bce_loss
 from regrace_slam.training.synthetic import rotation_z
@@ -50,6 +54,7 @@ class Trainer:
         val: PlaceSet | None,
         out_dir: str | Path,
         device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
     ):
         self.cfg = cfg
         self.tc = cfg.training
@@ -58,8 +63,9 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.device = torch.device(device)
         torch.manual_seed(self.tc.seed)
-        self.net = RegraceNet(cfg.model).to(self.device)
-        self.head = SimilarityHead(cfg.model.descriptor_dim).to(self.device)
+        self.dtype = dtype  # float64 to check the arithmetic (tests); training runs in float32
+        self.net = RegraceNet(cfg.model).to(self.device, dtype)
+        self.head = SimilarityHead(cfg.model.descriptor_dim).to(self.device, dtype)
         self.scale: float | None = None
         self.epoch = 0  # epochs completed, both stages
         self.history: list[dict] = []
@@ -73,6 +79,22 @@ class Trainer:
         self._optimizer: torch.optim.Optimizer | None = None
         self._scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
         self._stage: str | None = None
+        self.rank, self.processes = distributed.world()
+        if self.processes > 1:
+            if (2 * self.tc.batch_pairs) % self.processes:
+                raise InputError(
+                    None,
+                    f"a batch of {2 * self.tc.batch_pairs} submaps (training.batch_pairs "
+                    f"{self.tc.batch_pairs}) does not split over {self.processes} processes",
+                )
+            distributed.with_sync_batchnorm(self.net)
+            distributed.broadcast_parameters(self.net)
+            distributed.broadcast_parameters(self.head)
+
+    @property
+    def is_main(self) -> bool:
+        """The process that validates and writes (the only one without torch.distributed)."""
+        return self.rank == 0
 
     @property
     def total_epochs(self) -> int:
@@ -160,12 +182,15 @@ class Trainer:
     # -- one epoch ----------------------------------------------------------------------------------
 
     def train_step(self, idx: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
-        objs = [self.train_set.objects(k) for k in idx]
+        """One optimiser step on the batch ``idx``; under torch.distributed this process encodes its
+        slice, and the loss is computed on every process's descriptors (``distributed``)."""
+        mine = distributed.local_slice(len(idx))
+        objs = [self.train_set.objects(k) for k in idx[mine]]
         rotations = None
-        if self.tc.rotation_augmentation:
-            rotations = [rotation_z(a) for a in rng.uniform(0.0, 2 * math.pi, len(idx))]
-        batch = collate(objs, self.scale, self.cfg.model.points_per_object, rotations).to(self.device)
-        desc, _ = self.net(batch)
+        if self.tc.rotation_augmentation:  # drawn for the whole batch: every process draws the same
+            rotations = [rotation_z(a) for a in rng.uniform(0.0, 2 * math.pi, len(idx))][mine]
+        batch = collate(objs, self.scale, self.cfg.model.points_per_object, rotations)
+        desc = distributed.gather(self.net(batch.to(self.device, self.dtype))[0])
         positive, negative, same = (
             torch.from_numpy(m).to(self.device)
             for m in self.train_set.relations(idx, self.tc.positive_m, self.tc.negative_m)
@@ -181,11 +206,12 @@ class Trainer:
             )
         self._optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        distributed.average_gradients([p for group in self._optimizer.param_groups for p in group["params"]])
         self._optimizer.step()
         return {"loss": loss.item(), "triplet": triplet.item(), "bce": bce.item(), "active": active}
 
     def validate(self) -> dict[str, float] | None:
-        if self.val_set is None:
+        if self.val_set is None or not self.is_main:
             return None
         objs = [self.val_set.objects(k) for k in range(len(self.val_set))]
         desc = describe(objs, self.net, self.scale, self.tc.validation_batch_submaps)
@@ -238,10 +264,11 @@ class Trainer:
             "validation": val,
         }
         self.history.append(log)
-        self.save_checkpoint()
-        atomic_write_text(
-            self.out_dir / HISTORY_FILE, _json({"untrained": self.untrained, "epochs": self.history})
-        )
+        if self.is_main:
+            self.save_checkpoint()
+            atomic_write_text(
+                self.out_dir / HISTORY_FILE, _json({"untrained": self.untrained, "epochs": self.history})
+            )
         return log
 
     # -- the whole run ------------------------------------------------------------------------------

@@ -72,8 +72,9 @@ def test_provenance_names_paths_relative_to_the_training_folder(tmp_path):
 
 
 def test_a_training_run_writes_weights_that_load(tmp_path, simulated_dir):
-    """The whole command on two halves of a simulated drive: caches, one epoch, the exported
-    weights (which the pipeline then loads) and their provenance."""
+    """The whole command on two halves of a simulated drive, in two data-parallel processes
+    (torchrun): caches, one epoch, the exported weights (which the pipeline then loads) and their
+    provenance, written once."""
     import json
 
     from regrace_slam.config import Config
@@ -88,12 +89,13 @@ def test_a_training_run_writes_weights_that_load(tmp_path, simulated_dir):
     out = tmp_path / "out"
     run = subprocess.run(
         [sys.executable, "-m", "apps.cli", "train", str(train), str(val), "--out", str(out), "--epochs", "1",
-         "--refine-epochs", "0", "--cpu-config", "--workers", "1", "--config", str(config)],
+         "--refine-epochs", "0", "--cpu-config", "--workers", "1", "--config", str(config), "--nproc", "2"],
         capture_output=True, text=True, timeout=1200, cwd=Path(__file__).resolve().parents[2],
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
     meta = json.loads((out / "regrace_weights.json").read_text())
-    assert meta["train_submaps"] > 0 and meta["validation_submaps"] > 0
+    assert meta["train_submaps"] > 0 and meta["validation_submaps"] > 0 and meta["processes"] == 2
+    assert run.stderr.count("wrote ") == 1, run.stderr[-3000:]
     assert meta["command"].startswith("regrace-slam train ") and str(tmp_path) not in meta["command"]
     assert len(json.loads((out / "history.json").read_text())["epochs"]) == 1
     cfg = Config()
