@@ -42,6 +42,7 @@ COMMAND_MODULES = (
     "apps.evaluate",
     "apps.simulate",
     "apps.train",
+    "apps.benchmark",
 )
 
 for _module in COMMAND_MODULES:

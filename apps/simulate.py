@@ -1,4 +1,5 @@
-"""``regrace-slam simulate``: write a simulated KITTI-format sequence (city + HDL-64E)."""
+"""``regrace-slam simulate``: write a simulated KITTI-format sequence (city + HDL-64E), or a dataset of
+replicas, a city around each of several real trajectories."""
 
 from __future__ import annotations
 
@@ -16,18 +17,23 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from regrace_slam.config import load_config, with_overrides
+from apps.options import list_options_command
+from apps.progress import progress_bar
+from regrace_slam.config import SimulationConfig, load_config, with_overrides
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import output_folder
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("simulate")
+    @app.command("simulate", cls=list_options_command("--replicas", "--trajectory"))
     def simulate_command(
-        out: Path = typer.Option(..., "--out", help="output root; the sequence goes to OUT/sequences/XX"),
+        out: Path = typer.Option(None, "--out", help="output root; the sequence goes to OUT/sequences/XX"),
         route: str = typer.Option(None, "--route", help="route preset: tiny, town, revisits, kitti-like"),
-        trajectory: Path = typer.Option(
-            None, "--trajectory", help="a KITTI pose file (camera frame) to build the city around"
+        trajectory: list[Path] = typer.Option(
+            None,
+            "--trajectory",
+            help="a KITTI pose file (camera frame) to build the city around; with --dataset, any "
+            "number of them, each a sequence named after its file",
         ),
         calib: Path = typer.Option(
             None, "--calib", help="calib.txt with the Tr: line for --trajectory (default: found beside it)"
@@ -38,10 +44,41 @@ def register(app: typer.Typer) -> None:
         ),
         scans: int = typer.Option(None, "--scans", min=1, help="stop after this many scans"),
         config: Path = typer.Option(None, "--config", help="YAML configuration over the defaults"),
+        dataset: Path = typer.Option(
+            None, "--dataset", help="a KITTI dataset of replicas: DIR/sequences/XX and DIR/poses/XX.txt"
+        ),
+        replicas: list[str] = typer.Option(
+            None, "--replicas", help="with --dataset: the KITTI sequences to replicate, e.g. 00 02 05 06 08"
+        ),
+        poses: Path = typer.Option(
+            None,
+            "--poses",
+            help="KITTI's poses/ folder for --replicas (default: ../shared/data/kitti/poses beside the repo)",
+        ),
+        workers: int = typer.Option(
+            None, "--workers", min=1, help="with --dataset: CPUs of the local Ray (default: all cores)"
+        ),
+        address: str = typer.Option(None, "--address", help="with --dataset: join this Ray cluster"),
     ) -> None:
-        """Generate a sequence with labels and ground truth in the KITTI / SemanticKITTI layout."""
+        """Generate a sequence with labels and ground truth in the KITTI / SemanticKITTI layout; with
+        --dataset, one replica per real trajectory, one Ray task each."""
         from regrace_slam.simulation.generate import simulate
 
+        trajectory = list(trajectory or [])
+        if dataset is not None:
+            if out is not None or route is not None or sequence is not None or calib is not None:
+                wrong = "--out, --route, --sequence or --calib"
+                raise InputError(dataset, f"--dataset takes --replicas and --trajectory, not {wrong}")
+            cfg = with_overrides(load_config(config), {"simulation.seed": seed}).simulation
+            _simulate_dataset(dataset, replicas or [], trajectory, poses, cfg, scans, workers, address)
+            return
+        if out is None:
+            raise InputError(None, "give --out (one sequence) or --dataset (replicas)")
+        if replicas or workers is not None or address is not None or poses is not None:
+            raise InputError(None, "--replicas, --poses, --workers and --address go with --dataset")
+        if len(trajectory) > 1:
+            raise InputError(trajectory[1], "one --trajectory with --out; several go with --dataset")
+        trajectory = trajectory[0] if trajectory else None
         if route is not None and trajectory is not None:
             raise InputError(trajectory, "give either --route or --trajectory, not both")
         overrides = {"simulation.seed": seed, "simulation.sequence": sequence}
@@ -77,3 +114,48 @@ def register(app: typer.Typer) -> None:
             f"{elapsed:.0f} s ({elapsed / result.n_scans:.3f} s per scan)",
             highlight=False,
         )
+
+
+# KITTI's ground-truth poses beside the repository: where --poses points by default.
+KITTI_POSES = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "poses"
+
+
+def _simulate_dataset(
+    dataset: Path,
+    names: list[str],
+    trajectories: list[Path],
+    poses: Path | None,
+    cfg: SimulationConfig,
+    scans: int | None,
+    workers: int | None,
+    address: str | None,
+) -> None:
+    """Every replica of ``names`` (KITTI pose files in ``poses``) and ``trajectories`` into one
+    dataset, one Ray task each, a progress row per sequence."""
+    from regrace_slam.simulation.dataset import file_replicas, kitti_replicas, simulate_dataset
+
+    if not names and not trajectories:
+        raise InputError(dataset, "--dataset needs --replicas XX ... or --trajectory FILE ...")
+    if names:
+        poses = poses if poses is not None else KITTI_POSES
+        if not poses.is_dir():
+            raise InputError(poses, "KITTI poses folder not found; give --poses DATASET/poses")
+    replicas = (kitti_replicas(names, poses) if names else []) + file_replicas(trajectories)
+    output_folder(dataset)
+    console = Console(stderr=True)
+    start = time.perf_counter()
+    with progress_bar(console, "status") as bar:
+        rows = [bar.add_task(r.name, total=1, status=f"simulating {r.trajectory.name}") for r in replicas]
+
+        def done(k: int, result: dict) -> None:
+            info = result["info"]
+            status = f"{result['scans']} scans, {info['route_length_m']:.0f} m, {info['revisits']} revisits"
+            bar.update(rows[k], completed=1, status=status)
+
+        results = simulate_dataset(dataset, replicas, cfg, scans, workers, address, on_done=done)
+    elapsed = time.perf_counter() - start
+    console.print(
+        f"{dataset}: {len(results)} sequences ({' '.join(r['sequence'] for r in results)}), "
+        f"{sum(r['scans'] for r in results)} scans in {elapsed:.0f} s",
+        highlight=False,
+    )

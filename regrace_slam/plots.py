@@ -93,3 +93,51 @@ def plot_drift_sweep(path: str | Path, levels: list[dict], title: str = "") -> N
     ax2.set_ylabel("true loops kept")
     ax2.set_xlabel("odometry KITTI t_err [%]")
     save_figure(fig, path)
+
+
+def plot_benchmark(
+    path: str | Path,
+    trajectories: dict[str, dict[str, np.ndarray]],
+    ate: dict[str, tuple[float | None, float | None]],
+    title: str = "",
+) -> None:
+    """The benchmark in one figure: per sequence, the XY trajectories (``ground_truth``, ``odometry``,
+    ``slam``: (N, 2) arrays), then a bar chart of each sequence's ATE, odometry against SLAM."""
+    n = len(trajectories) + 1
+    cols = min(n, 3)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.6 * rows), squeeze=False)
+    flat = axes.ravel()
+    styles = {
+        "ground_truth": ("0.2", 1.5, "ground truth"),
+        "odometry": ("tab:orange", 1.1, "odometry (KISS-ICP)"),
+        "slam": ("tab:blue", 1.1, "SLAM (REGRACE loops)"),
+    }
+    for ax, (name, xy) in zip(flat, trajectories.items()):
+        for key, (color, lw, label) in styles.items():
+            if key in xy and len(xy[key]):
+                ax.plot(xy[key][:, 0], xy[key][:, 1], color=color, lw=lw, label=label)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.set_title(f"sequence {name}")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+    if trajectories:
+        flat[0].legend(loc="best", fontsize=8)
+    bars = flat[len(trajectories)]
+    names = list(ate)
+    x = np.arange(len(names))
+    for offset, k, color, label in ((-0.2, 0, "tab:orange", "odometry"), (0.2, 1, "tab:blue", "SLAM")):
+        values = [np.nan if ate[s][k] is None else ate[s][k] for s in names]
+        bars.bar(x + offset, values, width=0.4, color=color, label=label)
+    bars.set_xticks(x, names)
+    bars.set_xlabel("sequence")
+    bars.set_ylabel("ATE RMSE [m]")
+    bars.set_title("ATE: odometry vs SLAM")
+    bars.grid(axis="y", alpha=0.3)
+    bars.legend()
+    for ax in flat[n:]:
+        ax.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path)

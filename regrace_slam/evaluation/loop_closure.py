@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -247,4 +248,133 @@ def evaluate_registration_run(
     rte, rre = relative_errors(estimates, truth) if len(pairs) else (np.zeros(0), np.zeros(0))
     return RegistrationRun(
         summarize_registration(rte, rre), pairs, dist, rte, rre, accepted, 1e3 * spent / max(len(pairs), 1)
+    )
+
+
+# -- a sequence's evaluation files, as ``regrace-slam evaluate`` and the benchmark write them ----------
+
+
+def open_evaluation_sequence(sequence_dir: str | Path, cfg: Config):
+    """The KITTI sequence at ``sequence_dir``, checked to have what the evaluation needs."""
+    from regrace_slam.io.kitti import KittiSequence
+
+    sequence_dir = Path(sequence_dir)
+    if not (sequence_dir / "velodyne").is_dir():
+        raise InputError(sequence_dir, "not a KITTI sequence folder (no velodyne/ inside)")
+    sequence = KittiSequence(sequence_dir, **cfg.input.reader_options())
+    if sequence.gt_poses is None:
+        raise InputError(
+            sequence_dir,
+            "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt) and calib.txt",
+        )
+    return sequence
+
+
+def describe_evaluation_submaps(
+    sequence,
+    cfg: Config,
+    stride_m: float = 0.0,
+    progress: Callable[[int], None] | None = None,
+    threads: int = 1,
+) -> EvaluationSubmaps:
+    """``build_evaluation_submaps`` with the configured network, its thread pools limited to
+    ``threads`` (more only add contention beside the other stages' work)."""
+    from regrace_slam.model.describe import Describer
+    from regrace_slam.model.weights import load_model
+    from regrace_slam.runtime import limited_threads, reuse_freed_memory
+
+    describer = Describer(load_model(cfg.model), object_features=cfg.loops.object_features)
+    reuse_freed_memory()
+    with limited_threads(threads):
+        return build_evaluation_submaps(sequence, cfg, describer, stride_m, progress=progress)
+
+
+def _report_head(sequence, subs: EvaluationSubmaps, stride_m: float, weights) -> dict:
+    return {
+        "sequence": str(Path(sequence.root).resolve()),
+        "scans": len(sequence),
+        "submaps": len(subs),
+        "submap_stride_m": stride_m,
+        "weights": str(weights) if weights is not None else "shipped",
+    }
+
+
+def place_recognition_report(
+    sequence, subs: EvaluationSubmaps, run: PlaceRecognitionRun, cfg: Config, stride_m: float, weights
+) -> dict:
+    """The content of ``place_recognition.json``."""
+    result = _report_head(sequence, subs, stride_m, weights)
+    result.update(
+        {
+            "queries": run.queries,
+            "time_exclusion_s": cfg.loops.time_exclusion_s,
+            "top_k": cfg.loops.top_k,
+            "not_revisit_m": 20.0,
+            "rerank_ms_per_query": run.rerank_ms,
+        }
+    )
+    for name, variant in (("embedding", run.embedding), ("consistency", run.consistency)):
+        result[name] = {f"{d:g}m": m.to_dict() for d, m in variant.items()}
+    return result
+
+
+def write_place_recognition(out: str | Path, report: dict, run: PlaceRecognitionRun, name: str) -> None:
+    """``place_recognition.json`` and ``precision_recall.png`` in ``out``."""
+    from regrace_slam.evaluation.jsonfile import write_json
+    from regrace_slam.evaluation.place_recognition import plot_precision_recall
+
+    out = Path(out)
+    write_json(out / "place_recognition.json", report)
+    plot_precision_recall(
+        {
+            f"{label} {d:g} m": variant[d]
+            for label, variant in (("embedding", run.embedding), ("consistency", run.consistency))
+            for d in variant
+        },
+        out / "precision_recall.png",
+        title=f"{name}: {run.queries} queries",
+    )
+
+
+def registration_report(
+    sequence,
+    subs: EvaluationSubmaps,
+    run: RegistrationRun,
+    cfg: Config,
+    stride_m: float,
+    weights,
+    min_gap_s: float | None,
+    max_distance_m: float = 20.0,
+) -> dict:
+    """The content of ``registration.json``."""
+    from regrace_slam.evaluation.registration_eval import success_by_distance
+
+    centres, rate, counts = success_by_distance(run.distances, run.success)
+    result = _report_head(sequence, subs, stride_m, weights)
+    result.update(run.metrics.to_dict())
+    result.update(
+        {
+            "max_pair_distance_m": max_distance_m,
+            "min_time_gap_s": cfg.loops.time_exclusion_s if min_gap_s is None else min_gap_s,
+            "accepted_rate": float(run.accepted.mean()) if len(run.accepted) else None,
+            "registration_ms_per_pair": run.registration_ms,
+            "by_distance": {
+                "bin_centre_m": centres.tolist(),
+                "success_rate": [float(r) for r in rate],
+                "pairs": counts.tolist(),
+            },
+        }
+    )
+    return result
+
+
+def write_registration(out: str | Path, report: dict, run: RegistrationRun, name: str) -> None:
+    """``registration.json`` and ``registration_success.png`` in ``out``."""
+    from regrace_slam.evaluation.jsonfile import write_json
+    from regrace_slam.evaluation.registration_eval import plot_success_vs_distance
+
+    out = Path(out)
+    write_json(out / "registration.json", report)
+    plot_success_vs_distance(
+        run.distances, run.success, out / "registration_success.png", title=f"{name}: {len(run.pairs)} pairs"
     )

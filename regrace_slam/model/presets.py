@@ -3,6 +3,8 @@ fewer points per object so that training fits a few CPU cores. Both run the same
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from regrace_slam.config import Config
 from regrace_slam.errors import InputError
 
@@ -35,3 +37,15 @@ def preset_config(preset: str) -> Config:
     if preset == "reference":
         return Config()
     raise InputError(None, f"--preset must be one of {', '.join(PRESETS)}, not {preset!r}")
+
+
+def configured(config_file: str | Path | None, weights: str | Path | None, preset: str = "cpu") -> Config:
+    """The configuration a command runs with: the preset, the file's values over it, the weights."""
+    from regrace_slam.config import load_config
+
+    cfg = load_config(config_file, base=preset_config(preset))
+    if weights is not None:
+        if not Path(weights).is_file():
+            raise InputError(weights, "weights file not found")
+        cfg.model.weights = str(weights)
+    return cfg

@@ -144,11 +144,13 @@ def simulate(
     calib_file: str | Path | None = None,
     max_scans: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    threads: int = 0,
 ) -> SimulatedSequence:
-    """Generate ``out_dir/sequences/<cfg.sequence>``; ``progress(done, total)`` after each scan."""
+    """Generate ``out_dir/sequences/<cfg.sequence>``; ``progress(done, total)`` after each scan.
+    ``threads``: the ray caster's threads (0: all cores)."""
     cfg = cfg or SimulationConfig()
     world, traj, tr, info = build_scenario(cfg, route, trajectory_file, calib_file, max_scans)
-    sim = LidarSimulator(world, lidar_model(cfg), cfg.seed)
+    sim = LidarSimulator(world, lidar_model(cfg), cfg.seed, threads=threads)
     writer = SequenceWriter(out_dir, cfg.sequence, tr)
     n = len(traj.scan_times)
     writer.remove_stale_scans(n)

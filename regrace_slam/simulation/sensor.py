@@ -56,12 +56,14 @@ def _mesh_scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
 
 
 class LidarSimulator:
-    """Casts scans of ``world`` along a trajectory; the sensor's per-beam errors are fixed by ``seed``."""
+    """Casts scans of ``world`` along a trajectory; the sensor's per-beam errors are fixed by ``seed``.
+    ``threads``: Embree's threads per cast (0: all cores; a Ray task keeps to the CPUs it declared)."""
 
-    def __init__(self, world: World, model: LidarModel, seed: int):
+    def __init__(self, world: World, model: LidarModel, seed: int, threads: int = 0):
         self.world = world
         self.model = model
         self.seed = seed
+        self.threads = threads
         self.scene = _mesh_scene(world.mesh)
         rng = np.random.default_rng([seed, 0x5E5])
         nominal = np.deg2rad(hdl64e_elevations())
@@ -81,7 +83,7 @@ class LidarSimulator:
         return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
 
     def _cast(self, scene, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        ans = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.threads)
         return ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), ans["primitive_normals"].numpy()
 
     def cast(self, trajectory: Trajectory, index: int) -> RawScan:
