@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
+from kiss_icp.datasets import available_dataloaders
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import Progress
@@ -16,7 +18,22 @@ from apps.progress import progress_bar
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import output_folder
 
+if TYPE_CHECKING:
+    from regrace_slam.io.dataloader import LoaderOptions
+
 console = Console()
+
+# kiss_icp_pipeline's options, with its meanings (regrace_slam.io.dataloader); evaluate takes them too.
+dataloader_opt = typer.Option(
+    None,
+    "--dataloader",
+    help=f"read the data with this kiss-icp dataloader: {', '.join(sorted(available_dataloaders()))} "
+    "(default: a KITTI layout or a folder of scans; a .bag, .mcap or .pcap file or a ROS 2 bag folder "
+    "is recognized)",
+)
+sequence_opt = typer.Option(None, "--sequence", "-s", help="kitti, kitti_raw, nuscenes, helipr: the sequence")
+topic_opt = typer.Option(None, "--topic", "-t", help="rosbag, mcap: the PointCloud2 topic")
+meta_opt = typer.Option(None, "--meta", "-m", help="ouster: the sensor's metadata JSON file")
 
 
 def _progress() -> Progress:
@@ -65,15 +82,9 @@ def metrics_table(metrics: dict) -> Table:
 
 def configured(config_file: Path | None, weights: Path | None, preset: str = "cpu"):
     """The configuration a command runs with: the preset, the file's values over it, the weights."""
-    from regrace_slam.config import load_config
-    from regrace_slam.model.presets import preset_config
+    from regrace_slam.model.presets import configured as preset_configured
 
-    cfg = load_config(config_file, base=preset_config(preset))
-    if weights is not None:
-        if not weights.is_file():
-            raise InputError(weights, "weights file not found")
-        cfg.model.weights = str(weights)
-    return cfg
+    return preset_configured(config_file, weights, preset)
 
 
 def run_slam(
@@ -87,6 +98,7 @@ def run_slam(
     write_map: bool = True,
     preset: str = "cpu",
     odometry: tuple[Path, str, str] | None = None,
+    loader: LoaderOptions | None = None,
 ) -> dict:
     from regrace_slam.io.folder import open_sequence
     from regrace_slam.outputs import clear_run_outputs, write_outputs
@@ -96,7 +108,7 @@ def run_slam(
     cfg = configured(config_file, weights, preset)
     if labels is not None:
         cfg.input.labels = labels
-    sequence = open_sequence(sequence_dir, **cfg.input.reader_options())
+    sequence = open_sequence(sequence_dir, **cfg.input.reader_options(), loader=loader)
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
     odometry_poses = None
     if odometry is not None:
@@ -143,7 +155,7 @@ def register(app: typer.Typer) -> None:
     @app.command("run")
     def run_command(
         sequence_dir: Path = typer.Argument(
-            ..., help="KITTI sequence folder (SEQ/velodyne/...) or a folder of scans"
+            ..., help="KITTI sequence folder (SEQ/velodyne/...), a folder of scans, or a dataloader's data"
         ),
         out: Path = typer.Option(..., "--out", "-o", help="output folder"),
         config: Path = typer.Option(
@@ -166,12 +178,19 @@ def register(app: typer.Typer) -> None:
         odometry_frame: str = typer.Option(
             "lidar", "--odometry-frame", help="lidar | camera (KITTI's left camera; needs calib.txt)"
         ),
+        dataloader: str = dataloader_opt,
+        sequence: str = sequence_opt,
+        topic: str = topic_opt,
+        meta: Path = meta_opt,
     ) -> None:
         """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs."""
         if labels is not None and labels not in ("gt", "predicted", "none", "auto"):
             raise InputError(None, f"--labels must be gt, predicted or none, not {labels!r}")
+        from regrace_slam.io.dataloader import LoaderOptions
+
         external = (odometry, odometry_format, odometry_frame) if odometry is not None else None
-        run_slam(sequence_dir, out, config, weights, labels, n, resume, not no_map, preset, odometry=external)
+        loader = LoaderOptions.from_command_line(dataloader, sequence, topic, meta)
+        run_slam(sequence_dir, out, config, weights, labels, n, resume, not no_map, preset, external, loader)
 
     @app.command("demo")
     def demo_command(
@@ -219,7 +238,7 @@ def register(app: typer.Typer) -> None:
         config_path = run_dir / "config.yaml"
         cfg = load_config(config_path if config_path.is_file() else None)
         options = {**cfg.input.reader_options(), "labels": info["labels"]}
-        sequence = open_sequence(info["sequence_dir"], **options)
+        sequence = open_sequence(info["sequence_dir"], **options, loader=info["dataloader"])
         deskew = resolve_deskew(cfg, sequence.motion_compensated).submaps.deskew
         with _progress() as progress:
             task = progress.add_task("map", total=poses.shape[0], rate="", info="")

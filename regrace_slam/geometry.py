@@ -75,19 +75,20 @@ def sweep_offsets(points: np.ndarray) -> np.ndarray:
     return -np.arctan2(p[:, 1], p[:, 0]) / (2.0 * np.pi)
 
 
-def deskew_points(points: np.ndarray, motion: np.ndarray) -> np.ndarray:
+def deskew_points(points: np.ndarray, motion: np.ndarray, offsets: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) float32 points moved to where they were at mid-sweep, under constant velocity.
 
     ``motion`` (4, 4) is the sensor's motion over one sweep in the scan frame, inv(T_prev) @ T_scan.
-    A point fired at offset tau (``sweep_offsets``) becomes Exp(tau * Log(motion)) applied to it, as
-    in KISS-ICP; the exponential is exact, evaluated for all points at once (one rotation axis, one
-    angle per point). float32 like the scans: millimetres at 100 m."""
+    A point fired at offset tau (``offsets``, the sensor's per-point times as ``Frame.sweep_offsets``
+    holds them; by default ``sweep_offsets``, from its azimuth) becomes Exp(tau * Log(motion)) applied
+    to it, as in KISS-ICP; the exponential is exact, evaluated for all points at once (one rotation
+    axis, one angle per point). float32 like the scans: millimetres at 100 m."""
     import gtsam
 
     p = np.asarray(points, dtype=np.float32)
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(np.asarray(motion, dtype=np.float64)))
     omega, v = xi[:3], xi[3:]
-    tau = sweep_offsets(p).astype(np.float32)
+    tau = sweep_offsets(p).astype(np.float32) if offsets is None else np.asarray(offsets, dtype=np.float32)
     speed = float(np.linalg.norm(omega))
     if speed < 1e-9:
         return p + np.outer(tau, v.astype(np.float32))
@@ -105,3 +106,34 @@ def deskew_points(points: np.ndarray, motion: np.ndarray) -> np.ndarray:
     basis = np.stack([v, K @ v, K @ K @ v], axis=1).astype(np.float32)
     out += basis @ np.stack([tau, one_minus_cos / np.float32(speed), tau - sin / np.float32(speed)])
     return out.T
+
+
+_KEY_MULTIPLIERS = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+
+
+def _row_keys(points: np.ndarray) -> np.ndarray:
+    """(N,) uint64 hash of the bits of each float64 row (x, y, z)."""
+    bits = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    mixed = bits * _KEY_MULTIPLIERS  # wraps around, as a hash should
+    return mixed[:, 0] ^ mixed[:, 1] ^ mixed[:, 2]
+
+
+def kept_offsets(kept: np.ndarray, points: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(M,) float32 sweep offsets of ``kept``, points that a filter or voxel grid copied unchanged out
+    of ``points`` (as KISS-ICP's range filter and voxel grids copy them), each found by its exact
+    coordinates. The grids return points only: this is how per-point times follow them. A kept point
+    found nowhere (none is, unless two points' coordinates hash alike) gets its azimuth's offset."""
+    keys = _row_keys(kept)
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    source_keys = _row_keys(points)
+    at = np.minimum(np.searchsorted(sorted_keys, source_keys), max(len(kept) - 1, 0))
+    hit = sorted_keys[at] == source_keys if len(kept) else np.zeros(len(points), dtype=bool)
+    rows = order[at[hit]]
+    same = (kept[rows] == points[hit]).all(axis=1)  # a hash collision is no match
+    out = np.full(len(kept), np.nan, dtype=np.float32)
+    out[rows[same]] = np.asarray(offsets, dtype=np.float32)[hit][same]
+    lost = np.isnan(out)
+    if lost.any():
+        out[lost] = sweep_offsets(kept[lost])
+    return out

@@ -55,7 +55,7 @@ def fuse_map(
     for i in range(poses.shape[0]):
         frame = sequence.frame(i)
         sweep = motion.step(i, poses[i])
-        points = frame.points if sweep is None else deskew_points(frame.points, sweep)
+        points = frame.points if sweep is None else deskew_points(frame.points, sweep, frame.sweep_offsets)
         world = transform_points(poses[i], points)
         keys = _pack(world, voxel_m)
         first = _first_per_voxel(keys)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.config import OdometryConfig, decide_deskew
-from regrace_slam.geometry import deskew_points, snap_pose
+from regrace_slam.geometry import deskew_points, kept_offsets, snap_pose
 from regrace_slam.io.kitti import Frame
 from regrace_slam.io.store import fingerprint, load_arrays, save_arrays
 
@@ -66,14 +66,18 @@ class KissOdometry:
         the odometry exactly where the interrupted run was."""
         self.replay_prepared(self.prepare(frame), pose)
 
-    def prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+    def prepare(self, frame: Frame) -> tuple[np.ndarray, ...]:
         """(source, downsampled) of a scan: KISS-ICP's range filter and its two voxel grids, which
-        do not depend on the odometry's state (the pipeline's reader process runs them ahead)."""
+        do not depend on the odometry's state (the pipeline's reader process runs them ahead). A
+        scan with per-point times (``Frame.sweep_offsets``) also gets the offsets of both point sets,
+        for ``_deskewed``."""
         icp = self._icp
-        points = icp.preprocessor.preprocess(
-            np.ascontiguousarray(frame.points, dtype=np.float64), np.zeros(0), np.eye(4)
-        )
-        return icp.voxelize(points)
+        points = np.ascontiguousarray(frame.points, dtype=np.float64)
+        source, downsampled = icp.voxelize(icp.preprocessor.preprocess(points, np.zeros(0), np.eye(4)))
+        if frame.sweep_offsets is None:
+            return source, downsampled
+        down_offsets = kept_offsets(downsampled, points, frame.sweep_offsets)
+        return source, downsampled, kept_offsets(source, downsampled, down_offsets), down_offsets
 
     def register_prepared(self, prepared: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """``register`` of a scan already through ``prepare`` (same result)."""
@@ -85,11 +89,16 @@ class KissOdometry:
         """``replay`` of a scan already through ``prepare``."""
         self._advance(self._deskewed(prepared)[1], np.asarray(pose, dtype=np.float64))
 
-    def _deskewed(self, prepared: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def _deskewed(self, prepared: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+        source, downsampled, *offsets = prepared  # offsets: per-point times, when the scan has them
         motion = self._icp.last_delta  # the identity until two scans are registered: nothing to undo
         if not self.deskew or np.array_equal(motion, np.eye(4)):
-            return prepared
-        return tuple(deskew_points(points, motion).astype(np.float64) for points in prepared)
+            return source, downsampled
+        source_offsets, down_offsets = offsets or (None, None)
+        return (
+            deskew_points(source, motion, source_offsets).astype(np.float64),
+            deskew_points(downsampled, motion, down_offsets).astype(np.float64),
+        )
 
     def _align(self, source: np.ndarray, guess: np.ndarray | None = None, registration=None) -> np.ndarray:
         """ICP of ``source`` against the local map, from the constant-velocity prediction (or
@@ -128,6 +137,8 @@ def odometry_fingerprint(cfg: OdometryConfig, sequence, n_scans: int, external=N
     if external is not None:
         poses = np.ascontiguousarray(np.asarray(external, dtype=np.float64)[:n_scans])
         content["external"] = hashlib.sha256(poses.tobytes()).hexdigest()
+    if getattr(sequence, "loader_options", None) is not None:  # another topic of a bag: other scans
+        content["loader"] = sequence.loader_options
     return fingerprint(
         {
             **content,

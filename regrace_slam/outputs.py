@@ -168,15 +168,20 @@ def clear_run_outputs(out: Path) -> None:
 
 
 def read_run_info(run_dir: Path) -> dict:
-    """A finished run's ``run.json`` (what ``regrace-slam map`` needs), checked."""
+    """A finished run's ``run.json`` (what ``regrace-slam map`` needs), checked; its ``dataloader``
+    (``LoaderOptions``) when the run read its data through one."""
+    from regrace_slam.io.dataloader import LoaderOptions
+
     path = Path(run_dir) / RUN_INFO
     if not path.is_file():
         raise InputError(path, "not a finished run folder (run.json missing)")
     try:
         info = json.loads(path.read_text())
+        loader = info.get("dataloader")  # the kiss-icp dataloader options of a run made with one
         info = {"sequence_dir": str(info["sequence_dir"]), "labels": str(info["labels"]),
-                "scans": int(info["scans"])}
-    except (ValueError, KeyError, TypeError) as err:
+                "scans": int(info["scans"]),
+                "dataloader": None if loader is None else LoaderOptions(**dict(loader))}
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
         raise InputError(path, f"not a readable run description ({type(err).__name__}: {err})") from None
     return info
 
@@ -203,5 +208,7 @@ def write_outputs(
     if sequence is not None:  # what ``regrace-slam map`` needs to fuse the scans again
         info = {"sequence_dir": str(Path(sequence.root).resolve()), "labels": cfg.input.labels}
         info["scans"] = int(result.odometry.shape[0])
+        if getattr(sequence, "loader_options", None) is not None:
+            info["dataloader"] = sequence.loader_options
         atomic_write_text(out / RUN_INFO, json.dumps(info, indent=2) + "\n")
     return metrics

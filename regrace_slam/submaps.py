@@ -267,7 +267,7 @@ def buffer_scan(
     """A scan aggregated into voxels of its own frame; with ``motion`` (the sensor's motion over the
     sweep, inv(T_prev) @ T_scan), deskewed first (``geometry.deskew_points``)."""
     classes = None if frame.semantic is None else raw_to_index(frame.semantic)
-    points = frame.points if motion is None else deskew_points(frame.points, motion)
+    points = frame.points if motion is None else deskew_points(frame.points, motion, frame.sweep_offsets)
     cells = aggregate(*frame_votes(points, classes, frame.probabilities), voxel_m)
     return BufferedScan(cells, np.asarray(pose, float), frame.timestamp)
 

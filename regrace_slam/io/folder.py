@@ -1,5 +1,6 @@
 """A plain folder of scans (.bin/.pcd/.ply/...) with no poses, calibration or labels, read through
-kiss-icp's generic dataloader; and ``open_sequence``, which picks the right reader for a path."""
+kiss-icp's generic dataloader; and ``open_sequence``, which picks the right reader for a path (a
+KITTI layout, a folder of scans, or any kiss-icp dataloader: ``io.dataloader``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.errors import InputError
+from regrace_slam.io.dataloader import LoaderOptions
 from regrace_slam.io.kitti import SCAN_PERIOD_S, Frame, KittiSequence, ScanSequence, usable_points
 
 
@@ -71,11 +73,22 @@ def open_sequence(
     labels: str = "auto",
     predicted_dir: str = "predictions",
     elevation_correction_deg: float | None = None,
+    loader: LoaderOptions | None = None,
     **files,
 ):
-    """A KITTI-layout sequence when ``path`` has a velodyne/ folder, else a plain folder of scans
-    (read as they are: ``elevation_correction_deg`` applies to KITTI-layout scans)."""
+    """A KITTI-layout sequence when ``path`` has a velodyne/ folder; the data of a kiss-icp
+    dataloader with ``loader``, or when kiss-icp would guess one (a .bag, .mcap or .pcap file, a ROS
+    2 bag folder); else a plain folder of scans, read as it is (``elevation_correction_deg``
+    corrects KITTI-layout scans, by default KITTI's bias, and a dataloader's, by default not)."""
+    from regrace_slam.io.dataloader import DataloaderSequence, resolve_dataloader
+
     path = Path(path)
+    if loader is not None or not (path / "velodyne").is_dir():
+        loader, path = resolve_dataloader(path, loader)
+    if loader is not None:
+        if labels in ("gt", "predicted"):
+            raise InputError(path, f"labels={labels}: the {loader.dataloader} dataloader gives no labels")
+        return DataloaderSequence(path, loader, elevation_correction_deg)
     if not path.exists():
         raise InputError(path, "sequence folder does not exist")
     if (path / "velodyne").is_dir():

@@ -36,6 +36,9 @@ class Frame:
     instance: np.ndarray | None = None  # (N,) uint16
     probabilities: np.ndarray | None = None  # (N, NUM_CLASSES) float32
     timestamp: float = 0.0
+    # (N,) float32 time of each point within its sweep, in sweeps from mid-sweep (-0.5..0.5), from the
+    # sensor's per-point times; None: from each point's azimuth (``geometry.sweep_offsets``).
+    sweep_offsets: np.ndarray | None = None
 
 
 def read_calib(path: str | Path) -> np.ndarray:
@@ -94,7 +97,7 @@ def read_times(path: str | Path) -> np.ndarray:
 IMPLAUSIBLE_RANGE_M = 1000.0
 
 
-def usable_points(path: Path, points: np.ndarray) -> np.ndarray | None:
+def usable_points(path: Path | str, points: np.ndarray) -> np.ndarray | None:
     """The mask of points to keep (None: all of them), after one warning line naming the file, for
     points with non-finite coordinates or beyond ``IMPLAUSIBLE_RANGE_M``."""
     xyz = points[:, :3]
