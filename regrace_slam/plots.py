@@ -1,4 +1,6 @@
-"""Figures of a run: top-down trajectories with loop edges, and translation error along the path."""
+"""Every figure the tool writes, and the one place that picks matplotlib's backend (Agg: no display)
+and saves (atomically, with no timestamp or version in the PNG, so equal figures are equal files).
+The stages return the figures' data; these functions draw it."""
 
 from __future__ import annotations
 
@@ -10,13 +12,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from regrace_slam.evaluation.place_recognition import PlaceRecognitionMetrics  # noqa: E402
+from regrace_slam.evaluation.registration_eval import success_by_distance  # noqa: E402
 from regrace_slam.io.atomic import atomic_path  # noqa: E402
 
 
-def save_figure(fig, path: str | Path) -> None:
+def save_figure(fig, path: str | Path, dpi: float | str = 130, tight: bool = True) -> None:
     """Write a figure atomically (format from the suffix, PNG by default) and close it."""
+    fmt = Path(path).suffix.lstrip(".") or "png"
+    metadata = {"Software": None} if fmt == "png" else None
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight", format=Path(path).suffix.lstrip(".") or "png")
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight" if tight else None, format=fmt, metadata=metadata)
     plt.close(fig)
 
 
@@ -139,5 +145,52 @@ def plot_benchmark(
     for ax in flat[n:]:
         ax.axis("off")
     fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_precision_recall(
+    curves: dict[str, PlaceRecognitionMetrics], path: str | Path, title: str = ""
+) -> None:
+    """One precision-recall curve per labelled variant, F1max marked, written atomically as PNG."""
+    fig, ax = plt.subplots(figsize=(5.5, 4.5), dpi=120)
+    for label, m in curves.items():
+        f1 = "n/a" if m.f1_max is None else f"{m.f1_max:.3f}"
+        (line,) = ax.plot(m.curve_recall, m.curve_precision, label=f"{label} (F1max {f1})")
+        ax.plot([m.recall], [m.precision], "o", color=line.get_color())
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left", fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_success_vs_distance(
+    distances: np.ndarray,
+    success: np.ndarray,
+    path: str | Path,
+    bin_m: float = 2.0,
+    max_m: float = 20.0,
+    title: str = "",
+) -> None:
+    """Success rate per pair-distance bin (bars) with the pair count per bin, written atomically as PNG."""
+    centres, rate, counts = success_by_distance(distances, success, bin_m, max_m)
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.bar(centres, np.nan_to_num(rate), width=0.9 * bin_m, color="tab:blue")
+    for c, r, n in zip(centres, rate, counts, strict=True):
+        if n:
+            ax.text(c, min(np.nan_to_num(r) + 0.02, 1.0), str(int(n)), ha="center", fontsize=7)
+    ax.set_xlabel("distance between the submaps of a pair (m)")
+    ax.set_ylabel("registration success rate")
+    ax.set_ylim(0, 1.08)
+    ax.set_xlim(0, max_m)
+    ax.grid(alpha=0.3, axis="y")
+    if title:
+        ax.set_title(title)
     fig.tight_layout()
     save_figure(fig, path)

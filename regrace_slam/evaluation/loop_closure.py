@@ -321,7 +321,7 @@ def place_recognition_report(
 def write_place_recognition(out: str | Path, report: dict, run: PlaceRecognitionRun, name: str) -> None:
     """``place_recognition.json`` and ``precision_recall.png`` in ``out``."""
     from regrace_slam.evaluation.jsonfile import write_json
-    from regrace_slam.evaluation.place_recognition import plot_precision_recall
+    from regrace_slam.plots import plot_precision_recall
 
     out = Path(out)
     write_json(out / "place_recognition.json", report)
@@ -371,7 +371,7 @@ def registration_report(
 def write_registration(out: str | Path, report: dict, run: RegistrationRun, name: str) -> None:
     """``registration.json`` and ``registration_success.png`` in ``out``."""
     from regrace_slam.evaluation.jsonfile import write_json
-    from regrace_slam.evaluation.registration_eval import plot_success_vs_distance
+    from regrace_slam.plots import plot_success_vs_distance
 
     out = Path(out)
     write_json(out / "registration.json", report)

@@ -11,12 +11,9 @@ candidates hold one within d_tp.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
-
-from regrace_slam.plots import save_figure
 
 
 @dataclass
@@ -37,10 +34,6 @@ class PlaceRecognitionMetrics:
         out.pop("curve_precision")
         out.pop("curve_recall")
         return out
-
-
-def _fmt(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.3f}"
 
 
 def revisit_exists(
@@ -159,28 +152,3 @@ def evaluate_place_recognition(
         f1_max, p_best, r_best, threshold = (0.0 if n_rev else None), 0.0, 0.0, float("nan")
     counts = {"queries": n_q, "revisit_queries": n_rev, **counts}
     return PlaceRecognitionMetrics(d_tp, r1, r5, f1_max, threshold, p_best, r_best, counts, precision, recall)
-
-
-def plot_precision_recall(
-    curves: dict[str, PlaceRecognitionMetrics], path: str | Path, title: str = ""
-) -> None:
-    """One precision-recall curve per labelled variant, F1max marked, written atomically as PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 4.5), dpi=120)
-    for label, m in curves.items():
-        (line,) = ax.plot(m.curve_recall, m.curve_precision, label=f"{label} (F1max {_fmt(m.f1_max)})")
-        ax.plot([m.recall], [m.precision], "o", color=line.get_color())
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.set_xlim(0, 1.02)
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower left", fontsize=8)
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    save_figure(fig, path)

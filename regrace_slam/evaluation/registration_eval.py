@@ -4,13 +4,11 @@ most 2 m and its relative rotation error at most 5 deg; mean RTE (cm) and RRE (d
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from regrace_slam.evaluation.trajectory import pose_errors
-from regrace_slam.plots import save_figure
 
 
 @dataclass
@@ -84,34 +82,3 @@ def success_by_distance(
     with np.errstate(invalid="ignore", divide="ignore"):
         rate = np.where(counts > 0, hits / counts, np.nan)
     return 0.5 * (edges[:-1] + edges[1:]), rate, counts
-
-
-def plot_success_vs_distance(
-    distances: np.ndarray,
-    success: np.ndarray,
-    path: str | Path,
-    bin_m: float = 2.0,
-    max_m: float = 20.0,
-    title: str = "",
-) -> None:
-    """Success rate per pair-distance bin (bars) with the pair count per bin, written atomically as PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    centres, rate, counts = success_by_distance(distances, success, bin_m, max_m)
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    ax.bar(centres, np.nan_to_num(rate), width=0.9 * bin_m, color="tab:blue")
-    for c, r, n in zip(centres, rate, counts, strict=True):
-        if n:
-            ax.text(c, min(np.nan_to_num(r) + 0.02, 1.0), str(int(n)), ha="center", fontsize=7)
-    ax.set_xlabel("distance between the submaps of a pair (m)")
-    ax.set_ylabel("registration success rate")
-    ax.set_ylim(0, 1.08)
-    ax.set_xlim(0, max_m)
-    ax.grid(alpha=0.3, axis="y")
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    save_figure(fig, path)

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from regrace_slam.io.atomic import atomic_path
 from regrace_slam.semantics import colours
 from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT
 from regrace_slam.simulation.world import World
@@ -43,10 +42,7 @@ def top_down_image(world: World, resolution: float) -> tuple[np.ndarray, tuple[f
 def save_top_down(world: World, scan_poses: np.ndarray, path: str | Path, title: str = "",
                   revisits: list[dict] | None = None) -> None:
     """Write a PNG of the world from above with the route (start, end, revisited stretches)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from regrace_slam.plots import plt, save_figure
 
     x0, x1, y0, y1 = world.layout.extent
     resolution = max(0.25, max(x1 - x0, y1 - y0) / 3000.0)
@@ -76,6 +72,4 @@ def save_top_down(world: World, scan_poses: np.ndarray, path: str | Path, title:
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", metadata={"Software": None})
-    plt.close(fig)
+    save_figure(fig, path, dpi="figure", tight=False)

@@ -1,11 +1,8 @@
 import numpy as np
 import pytest
 
-from regrace_slam.evaluation.place_recognition import (
-    evaluate_place_recognition,
-    plot_precision_recall,
-    revisit_exists,
-)
+from regrace_slam.evaluation.place_recognition import evaluate_place_recognition, revisit_exists
+from regrace_slam.plots import plot_precision_recall
 
 # Rows 0-3: old submaps. Rows 4-7 and 9: queries. Row 8 lies 0.5 m from query 7 but is too recent.
 X = np.array([0.0, 10.0, 50.0, 100.0, 1.0, 11.0, 60.0, 200.0, 200.5, 99.0])
@@ -21,6 +18,7 @@ RANKED = np.array(
         [3, 2, 1, 0, -1],  # x=99: top-1 row 3 at 1 m (true positive)
     ]
 )
+
 CONSISTENCY = np.array([10.0, 8.0, 9.0, 2.0, 5.0])
 
 

@@ -3,11 +3,11 @@ import pytest
 
 from regrace_slam.evaluation.registration_eval import (
     pairs_within,
-    plot_success_vs_distance,
     relative_errors,
     success_by_distance,
     summarize_registration,
 )
+from regrace_slam.plots import plot_success_vs_distance
 
 
 def yaw_pose(deg: float, t) -> np.ndarray:
