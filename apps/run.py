@@ -101,6 +101,7 @@ def run_slam(
     loader: LoaderOptions | None = None,
 ) -> dict:
     from regrace_slam.io.folder import open_sequence
+    from regrace_slam.objects.extractor import uses_labels
     from regrace_slam.outputs import clear_run_outputs, write_outputs
     from regrace_slam.pipeline import SlamPipeline
 
@@ -116,7 +117,7 @@ def run_slam(
 
         path, fmt, frame = odometry
         odometry_poses = read_odometry(path, len(sequence), fmt, frame, sequence.calib)
-    mode = "labels" if sequence.has_labels and cfg.input.labels != "none" else "label-free objects"
+    mode = "labels" if uses_labels(sequence, cfg.input) else "label-free objects"
     source = f", odometry from {odometry[0]}" if odometry is not None else ""
     console.print(f"[bold]regrace-slam run[/] {sequence_dir} -> {out}  ({n} scans, {mode}{source})")
     if not resume:

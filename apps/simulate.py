@@ -62,8 +62,6 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Generate a sequence with labels and ground truth in the KITTI / SemanticKITTI layout; with
         --dataset, one replica per real trajectory, one Ray task each."""
-        from regrace_slam.simulation.generate import simulate
-
         trajectory = list(trajectory or [])
         if dataset is not None:
             if out is not None or route is not None or sequence is not None or calib is not None:
@@ -83,37 +81,47 @@ def register(app: typer.Typer) -> None:
             raise InputError(trajectory, "give either --route or --trajectory, not both")
         overrides = {"simulation.seed": seed, "simulation.sequence": sequence}
         cfg = with_overrides(load_config(config), overrides).simulation
-        output_folder(out)
-        console = Console(stderr=True)
-        start = time.perf_counter()
-        with Progress(
-            TextColumn("[bold]simulate[/]"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=console,
-            transient=False,
-        ) as bar:
-            task = bar.add_task("scans", total=None)
-            result = simulate(
-                out,
-                cfg,
-                route=route,
-                trajectory_file=trajectory,
-                calib_file=calib,
-                max_scans=scans,
-                progress=lambda done, total: bar.update(task, completed=done, total=total),
-            )
-        elapsed = time.perf_counter() - start
-        info = result.info
-        console.print(
-            f"{result.root}: {result.n_scans} scans, {info['route_length_m']:.0f} m, "
-            f"{info['revisits']} revisits ({info['same_direction']} same, {info['opposite_direction']} "
-            f"opposite direction), {info['points_per_scan']['mean']} points per scan, "
-            f"{elapsed:.0f} s ({elapsed / result.n_scans:.3f} s per scan)",
-            highlight=False,
+        _simulate_sequence(out, cfg, route, trajectory, calib, scans)
+
+
+def _simulate_sequence(
+    out: Path, cfg: SimulationConfig, route: str | None, trajectory: Path | None, calib: Path | None,
+    scans: int | None,
+) -> None:  # fmt: skip
+    """One sequence into OUT/sequences/XX, with a progress bar and a one-line summary."""
+    from regrace_slam.simulation.generate import simulate
+
+    output_folder(out)
+    console = Console(stderr=True)
+    start = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]simulate[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    ) as bar:
+        task = bar.add_task("scans", total=None)
+        result = simulate(
+            out,
+            cfg,
+            route=route,
+            trajectory_file=trajectory,
+            calib_file=calib,
+            max_scans=scans,
+            progress=lambda done, total: bar.update(task, completed=done, total=total),
         )
+    elapsed = time.perf_counter() - start
+    info = result.info
+    console.print(
+        f"{result.root}: {result.n_scans} scans, {info['route_length_m']:.0f} m, "
+        f"{info['revisits']} revisits ({info['same_direction']} same, {info['opposite_direction']} "
+        f"opposite direction), {info['points_per_scan']['mean']} points per scan, "
+        f"{elapsed:.0f} s ({elapsed / result.n_scans:.3f} s per scan)",
+        highlight=False,
+    )
 
 
 # KITTI's ground-truth poses beside the repository: where --poses points by default.

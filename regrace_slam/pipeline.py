@@ -27,6 +27,7 @@ from regrace_slam.loops.closer import LoopCloser, LoopRecord
 from regrace_slam.model.describe import Describer
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.model.weights import load_model
+from regrace_slam.objects.extractor import submap_objects, uses_labels
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.odometry import OdometryCache, odometry_fingerprint
 from regrace_slam.runtime import (
@@ -97,13 +98,6 @@ class SlamPipeline:
         self.describer = Describer(self.model, object_features=self.cfg.loops.object_features)
 
     # -- stages -------------------------------------------------------------------------------------
-    def _objects(self, submap, labelled: bool) -> SubmapObjects:
-        from regrace_slam.objects.extractor import extract_objects, extract_objects_labelfree
-
-        if labelled:
-            return extract_objects(submap, self.cfg.objects)
-        return extract_objects_labelfree(submap.points, self.cfg.objects, submap_id=submap.id)
-
     def run(self, sequence, max_scans: int | None = None, odometry: np.ndarray | None = None) -> SlamResult:
         """Run SLAM over the first ``max_scans`` scans (all by default) of a sequence or folder.
 
@@ -158,7 +152,7 @@ class SlamPipeline:
         n = len(sequence) if max_scans is None else min(len(sequence), max_scans)
         if n < 2:
             raise InputError(sequence.root, f"a SLAM run needs at least 2 scans, found {n}")
-        labelled = bool(sequence.has_labels) and self.cfg.input.labels != "none"
+        labelled = uses_labels(sequence, self.cfg.input)
         return sequence, n, labelled, resolve_deskew(self.cfg, sequence.motion_compensated)
 
     def _caches(self, cfg: Config, sequence, n: int, labelled: bool, odometry):
@@ -209,7 +203,7 @@ class SlamPipeline:
         t0 = time.perf_counter()
         submap = pending.build()
         t1 = time.perf_counter()
-        objects = self._objects(submap, labelled)
+        objects = submap_objects(submap, labelled, self.cfg.objects)
         descriptor = self.describer.one(objects) if len(objects) else None
         timer.add("fusion", t1 - t0)
         timer.add("descriptor", time.perf_counter() - t1)

@@ -76,15 +76,14 @@ def build_evaluation_submaps(
     """Submaps on the ground-truth poses (one per scan when ``stride_m`` is 0), with their objects
     (semantic when the sequence has labels and ``cfg.input.labels`` allows, else label-free) and
     descriptors. ``progress(n)`` is called with the number of scans read."""
-    from regrace_slam.objects.extractor import extract_objects
-    from regrace_slam.objects.labelfree import extract_objects_labelfree
+    from regrace_slam.objects.extractor import submap_objects, uses_labels
     from regrace_slam.submaps import build_submaps
 
     root = getattr(sequence, "root", None)
     gt = getattr(sequence, "gt_poses", None)
     if gt is None:
         raise InputError(root, "the evaluation needs ground-truth poses (poses.txt or ../../poses/NAME.txt)")
-    labelled = bool(getattr(sequence, "has_labels", False)) and cfg.input.labels != "none"
+    labelled = uses_labels(sequence, cfg.input)
     keep_points = max(cfg.registration.source_points_per_object, cfg.registration.target_points_per_object)
     poses, times, objects, descriptors, pending = [], [], [], [], []
 
@@ -96,11 +95,7 @@ def build_evaluation_submaps(
     compensated = getattr(sequence, "motion_compensated", None)
     submap_cfg = resolve_deskew(cfg, compensated).submaps.model_copy(update={"stride_m": stride_m})
     for submap in build_submaps(sequence, gt, submap_cfg, progress=progress):
-        if labelled:
-            obj = extract_objects(submap, cfg.objects)
-        else:
-            obj = extract_objects_labelfree(submap.points, cfg.objects, submap_id=submap.id)
-        pending.append(obj)
+        pending.append(submap_objects(submap, labelled, cfg.objects))
         poses.append(submap.pose)
         times.append(submap.timestamp)
         if len(pending) >= batch:

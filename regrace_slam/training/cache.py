@@ -117,8 +117,7 @@ def build_sequence_cache(
     positives) exist along the whole route. Sequences without labels use the label-free objects (the
     network never sees labels). ``progress(done, total)`` is called per scan."""
     from regrace_slam.io.kitti import KittiSequence
-    from regrace_slam.objects.extractor import extract_objects
-    from regrace_slam.objects.labelfree import extract_objects_labelfree
+    from regrace_slam.objects.extractor import submap_objects, uses_labels
     from regrace_slam.submaps import build_submaps
 
     seq_dir, cache_dir = Path(seq_dir), Path(cache_dir)
@@ -132,7 +131,8 @@ def build_sequence_cache(
         raise InputError(
             seq_dir, "training needs ground-truth poses (poses.txt or ../../poses/NAME.txt) and calib.txt"
         )
-    mode = "semantic" if sequence.has_labels else "labelfree"
+    labelled = uses_labels(sequence, cfg.input)
+    mode = "semantic" if labelled else "labelfree"
     objects = ObjectCache(cache_dir / OBJECTS_DIR, cfg.objects, mode)
     submap_cfg = cfg.submaps.model_copy(update={"stride_m": cfg.training.submap_stride_m})
     ids, poses, times, files = [], [], [], []
@@ -144,13 +144,8 @@ def build_sequence_cache(
         if progress:
             progress(done, len(sequence))
 
-    def extract(submap) -> SubmapObjects:
-        if mode == "semantic":
-            return extract_objects(submap, cfg.objects)
-        return extract_objects_labelfree(submap.points, cfg.objects, submap.id)
-
     for submap in build_submaps(sequence, sequence.gt_poses, submap_cfg, progress=tick):
-        objects.get(submap.id, lambda submap=submap: extract(submap))
+        objects.get(submap.id, lambda submap=submap: submap_objects(submap, labelled, cfg.objects))
         ids.append(submap.id)
         poses.append(submap.pose)
         times.append(submap.timestamp)
