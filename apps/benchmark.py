@@ -89,7 +89,9 @@ def register(app: typer.Typer) -> None:
         write_map: bool = typer.Option(False, "--map", help="also write each SLAM run's map.ply"),
     ) -> None:
         """Full SLAM, place recognition and registration on every sequence, one Ray task each; the
-        paper's tables with the published figures beside ours."""
+        paper's tables with the published figures beside ours.
+
+        Example: regrace-slam benchmark replicas --sequences 00 05 --out bench --workers 2"""
         from regrace_slam.evaluation.benchmark import KINDS, BenchmarkOptions, TaskOutcome, run_benchmark
 
         options = BenchmarkOptions(config, weights, preset, stride, max_pairs, write_map)

@@ -212,7 +212,9 @@ def register(app: typer.Typer) -> None:
         topic: str = topic_opt,
         meta: Path = meta_opt,
     ) -> None:
-        """Recall@1, Recall@5 and F1max at 3, 5 and 20 m, by descriptor distance and by consistency."""
+        """Recall@1, Recall@5 and F1max at 3, 5 and 20 m, by descriptor distance and by consistency.
+
+        Example: regrace-slam evaluate place-recognition DATASET/sequences/00 --out eval/00"""
         loader = _loader(dataloader, sequence, topic, meta)
         place_recognition(sequence_dir, out, config, weights, stride, loader)
 
@@ -236,7 +238,9 @@ def register(app: typer.Typer) -> None:
         topic: str = topic_opt,
         meta: Path = meta_opt,
     ) -> None:
-        """Success rate (RTE <= 2 m, RRE <= 5 deg) and mean errors over submap pairs within 20 m."""
+        """Success rate (RTE <= 2 m, RRE <= 5 deg) and mean errors over submap pairs within 20 m.
+
+        Example: regrace-slam evaluate registration DATASET/sequences/00 --out eval/00"""
         loader = _loader(dataloader, sequence, topic, meta)
         registration(sequence_dir, out, config, weights, stride, min_gap, max_pairs, loader)
 
@@ -259,6 +263,8 @@ def register(app: typer.Typer) -> None:
         meta: Path = meta_opt,
     ) -> None:
         """Loops kept and drift removed as the odometry drifts more: one run, then the loop stages
-        and the back-end again on odometry with a seeded drift of each level."""
+        and the back-end again on odometry with a seeded drift of each level.
+
+        Example: regrace-slam evaluate drift DATASET/sequences/00 --out drift/00 --false-loops 10"""
         loader = _loader(dataloader, sequence, topic, meta)
         drift(sequence_dir, out, config, weights, _levels(levels), seed, false_loops, resume, n, loader)

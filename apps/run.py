@@ -184,7 +184,9 @@ def register(app: typer.Typer) -> None:
         topic: str = topic_opt,
         meta: Path = meta_opt,
     ) -> None:
-        """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs."""
+        """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs.
+
+        Example: regrace-slam run DATASET/sequences/00 --out runs/00"""
         if labels is not None and labels not in ("gt", "predicted", "none", "auto"):
             raise InputError(None, f"--labels must be gt, predicted or none, not {labels!r}")
         from regrace_slam.io.dataloader import LoaderOptions
@@ -198,7 +200,9 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("regrace_demo"), "--out", "-o", help="demo folder"),
         seed: int = typer.Option(0, "--seed"),
     ) -> None:
-        """Simulate the 'town' preset and run full SLAM on it."""
+        """Simulate the 'town' preset and run full SLAM on it.
+
+        Example: regrace-slam demo --out regrace_demo"""
         from regrace_slam.config import SimulationConfig
         from regrace_slam.simulation.generate import simulate
 
@@ -221,7 +225,9 @@ def register(app: typer.Typer) -> None:
         run_dir: Path = typer.Argument(..., help="a finished run's output folder"),
         voxel: float = typer.Option(0.25, "--voxel", help="map voxel size [m]"),
     ) -> None:
-        """Rebuild map.ply of a finished run from its scans and optimized poses."""
+        """Rebuild map.ply of a finished run from its scans and optimized poses.
+
+        Example: regrace-slam map runs/00 --voxel 0.2"""
         from regrace_slam.config import load_config, resolve_deskew
         from regrace_slam.io.folder import open_sequence
         from regrace_slam.io.trajectory import read_kitti_poses

@@ -61,7 +61,9 @@ def register(app: typer.Typer) -> None:
         address: str = typer.Option(None, "--address", help="with --dataset: join this Ray cluster"),
     ) -> None:
         """Generate a sequence with labels and ground truth in the KITTI / SemanticKITTI layout; with
-        --dataset, one replica per real trajectory, one Ray task each."""
+        --dataset, one replica per real trajectory, one Ray task each.
+
+        Example: regrace-slam simulate --out sim --route town --seed 3"""
         trajectory = list(trajectory or [])
         if dataset is not None:
             if out is not None or route is not None or sequence is not None or calib is not None:

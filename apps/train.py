@@ -121,7 +121,9 @@ def register(app: typer.Typer) -> None:
             1, "--nproc", min=1, help="data-parallel training processes on this machine (via torchrun)"
         ),
     ) -> None:
-        """Train the descriptor network with batch-hard triplet + similarity BCE; validate every epoch."""
+        """Train the descriptor network with batch-hard triplet + similarity BCE; validate every epoch.
+
+        Example: regrace-slam train a/sequences/00 b/sequences/00 --val c/sequences/00 --out train"""
         import torch
 
         if nproc > 1 and "RANK" not in os.environ:

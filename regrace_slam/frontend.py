@@ -15,7 +15,7 @@ reader and the thread that runs the loop stages. KISS-ICP splits each ICP iterat
 and waits for the slower half; at equal priority the other processes keep preempting one of its
 threads, and it then spends its time waiting instead of registering. Deprioritized, they take
 the cores while ICP is between iterations or waiting for a scan, and the queues absorb the
-difference. benchmarks/bench_pipeline.py measures the stages and the whole; docs/speed.md has the
+difference. benchmarks/bench_pipeline.py measures the stages and the whole; docs/performance.md has the
 figures.
 """
 

@@ -2,7 +2,7 @@
 
 On a small, busy machine the thread pools of torch and OpenBLAS spend their time waiting for each
 other and run slower than one thread; the pipeline's own processes and stage threads are the
-parallelism (benchmarks/bench_pipeline.py, docs/speed.md)."""
+parallelism (benchmarks/bench_pipeline.py, docs/performance.md)."""
 
 from __future__ import annotations
 

@@ -34,8 +34,8 @@ def _command() -> list[str]:
     return [str(script)] if script.is_file() else [sys.executable, "-m", "apps.cli"]
 
 
-def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    proc = subprocess.run([*_command(), *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
+def cli(*args: str, timeout: float = 600, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    proc = subprocess.run([*_command(), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
     assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr[-3000:]
     return proc
 

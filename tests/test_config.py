@@ -39,3 +39,15 @@ def test_overrides_are_validated_with_dotted_keys():
         with_overrides(Config(), {"simulation.sequence": "../x"})
     with pytest.raises(ConfigError, match="loops.nope: unknown key"):
         with_overrides(Config(), {"loops.nope": 1})
+
+
+def test_configuration_reference_in_docs_is_the_live_tree():
+    """docs/configuration.md is generated from the configuration tree; regenerate it with
+    ``regrace-slam config --reference > docs/configuration.md`` when a setting changes."""
+    from pathlib import Path
+
+    from regrace_slam.config import config_reference
+    from regrace_slam.model.presets import preset_config
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "configuration.md"
+    assert doc.read_text() == config_reference(preset_config("reference"), preset_config("cpu"))
