@@ -187,9 +187,15 @@ def read_run_info(run_dir: Path) -> dict:
 
 
 def write_outputs(
-    out: Path, result: SlamResult, cfg: Config, sequence=None, write_map: bool = True, progress=None
+    out: str | Path, result: SlamResult, cfg: Config, sequence=None, write_map: bool = True, progress=None
 ) -> dict:
-    """Write every output file of a run; returns the metrics dictionary."""
+    """Write every output file of a run; returns the metrics dictionary. ``sequence``: the one the
+    run read, or its path (needed for map.ply and run.json)."""
+    out = Path(out)
+    if isinstance(sequence, (str, Path)):
+        from regrace_slam.io.folder import open_sequence
+
+        sequence = open_sequence(sequence, **cfg.input.reader_options())
     output_folder(out)
     clear_run_outputs(out)
     write_trajectories(out, "poses_odometry", result.scan_times, result.odometry, result.calib)

@@ -55,3 +55,15 @@ def test_readme_command_runs_as_written(workdir, command):
     args = shlex.split(command)[1:]
     res = cli(*args, cwd=workdir, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
+
+
+def test_readme_python_runs_as_written(workdir):
+    """The README's Python block, from the same folder (DATASET/sequences/00 exists there)."""
+    import subprocess
+    import sys
+
+    code = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)[0]
+    run = [sys.executable, "-c", code]
+    res = subprocess.run(run, cwd=workdir, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (workdir / "runs" / "00" / "metrics.json").is_file()
