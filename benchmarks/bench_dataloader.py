@@ -9,10 +9,10 @@ machine hits them all), and the ratio to the KITTI layout.
     .venv/bin/python benchmarks/bench_dataloader.py SEQUENCE_DIR [--scans 40] [--repeat 5]
 
 Opening a reader is timed apart (kiss-icp's bag loaders build their message decoders then, once a
-sequence). A run reads the scans in its reader process; the process that writes the outputs then
-needs the scan times, which for a recording is one more pass over the messages' stamps
-(``DataloaderSequence.times``): the ``+times`` columns count it. The recordings go to a temporary
-folder, removed at the end. The tests write their recordings with ``write_recording`` too.
+sequence). A run reads every scan once, in its reader process, and takes the scan times from the
+frames it read (``FrontendResult.times``), so no further pass over a recording's stamps is made.
+The recordings go to a temporary folder, removed at the end. The tests write their recordings with
+``write_recording`` too.
 """
 
 from __future__ import annotations
@@ -133,21 +133,16 @@ def write_recording(
     return dest / f"{dest.name}.mcap"
 
 
-def timed_read(open_sequence, scans: int) -> tuple[float, float, float, list]:
-    """CPU seconds to open a sequence, to read its first ``scans`` frames, and, in a second instance
-    that read none, to get its scan times (nothing to do for the KITTI layout); and the frames.
-    CPU time, the process's own: on a machine shared with other work, wall time mostly measures
-    that work."""
+def timed_read(open_sequence, scans: int) -> tuple[float, float, list]:
+    """CPU seconds to open a sequence and to read its first ``scans`` frames, and the frames. CPU
+    time, the process's own: on a machine shared with other work, wall time mostly measures that
+    work."""
     clock = time.process_time
     start = clock()
     sequence = open_sequence()
     opened = clock()
     frames = [sequence.frame(i) for i in range(scans)]
-    read = clock()
-    other = open_sequence()
-    start_times = clock()
-    other.times  # noqa: B018 (the stamp pass of a process that read no scan)
-    return opened - start, read - opened, clock() - start_times, frames
+    return opened - start, clock() - opened, frames
 
 
 def main() -> None:
@@ -188,12 +183,9 @@ def main() -> None:
         per_scan = 1e3 / scans
         base = best["KITTI layout"][1]
         print(f"{scans} scans of {args.sequence}, best of {args.repeat}; CPU ms per scan, open in ms")
-        print(f"{'reader':22s} {'open':>6s} {'read':>6s} {'ratio':>6s} {'+times':>7s} {'ratio':>6s}")
-        for label, (opening, reading, stamps) in best.items():
-            print(
-                f"{label:22s} {opening * 1e3:6.1f} {reading * per_scan:6.2f} {reading / base:6.2f} "
-                f"{(reading + stamps) * per_scan:7.2f} {(reading + stamps) / base:6.2f}"
-            )
+        print(f"{'reader':22s} {'open':>6s} {'read':>6s} {'ratio':>6s}")
+        for label, (opening, reading) in best.items():
+            print(f"{label:22s} {opening * 1e3:6.1f} {reading * per_scan:6.2f} {reading / base:6.2f}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

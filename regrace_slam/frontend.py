@@ -50,6 +50,9 @@ class FrontendResult:
 
     poses: np.ndarray  # (N, 4, 4) T_world_scan from KISS-ICP
     seconds: dict[str, float]  # "odometry" (reading, preprocessing, ICP) and "submap" (voxel pre-aggregation)
+    # (N,) every scan's time, as read: a recording's are its message stamps, which the process that
+    # writes the outputs would otherwise have to read again (``DataloaderSequence.times``)
+    times: np.ndarray | None = None
 
 
 class FrontendError(RuntimeError):
@@ -175,6 +178,7 @@ class Frontend:
         self._fusion: queue.Queue = queue.Queue()
         self._drain = threading.Thread(target=self._drain_fusion, name="regrace-fusion", daemon=True)
         self._store = ScanStore(cfg.submaps)
+        self._times: list[float] = []
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
         self._reader = ctx.Process(
@@ -230,12 +234,15 @@ class Frontend:
             if kind == "scan":
                 i, pose, closed, keep_from = payload
                 frame = self._next_fusion(i) if i >= 0 else None
+                if frame is not None:
+                    self._times.append(frame.timestamp)
                 t0 = time.perf_counter()
                 pending = self._store.receive(i, frame, pose, closed, keep_from)
                 self._buffer_seconds += time.perf_counter() - t0
                 yield from pending
             elif kind == "done":
                 payload.seconds["submap"] = self._buffer_seconds
+                payload.times = np.asarray(self._times, dtype=np.float64)
                 self.result = payload
                 return
             else:
@@ -313,11 +320,13 @@ class InlineFrontend:
     def submaps(self) -> Iterator[PendingSubmap]:
         """The closed windows in order."""
         seconds = {"odometry": 0.0, "submap": 0.0}
+        times = np.zeros(self._n)
         for i in range(self._n):
             if self._stop.is_set():
                 raise KeyboardInterrupt
             t0 = time.perf_counter()
             frame = self._sequence.frame(i)
+            times[i] = frame.timestamp
             pose = self._odometry.step(i, self._odometry.prepare(frame))
             closed, keep_from = self._tracker.step(i, pose[:3, 3])
             t1 = time.perf_counter()
@@ -328,4 +337,4 @@ class InlineFrontend:
             yield from pending
         poses = self._odometry.finish()
         yield from self._store.receive(-1, None, None, self._tracker.finish(), None)
-        self.result = FrontendResult(poses, seconds)
+        self.result = FrontendResult(poses, seconds, times)

@@ -136,7 +136,7 @@ class SlamPipeline:
             timer.add(key, seconds)
         slam, submap_slam = self._write_back(front.poses, submaps, closer, timer)
         return SlamResult(
-            str(sequence.name), np.asarray(sequence.times[:n], dtype=np.float64), front.poses, slam,
+            str(sequence.name), front.times, front.poses, slam,
             submaps, submap_slam, closer.loops, [(lp.query, lp.candidate) for lp in closer.removed],
             _timing_ms(timer.total, n, len(submaps), len(closer.loops)), time.perf_counter() - start_wall,
             gt, sequence.calib, closer.graph, cfg,
