@@ -102,8 +102,7 @@ def run_slam(
 ) -> dict:
     from regrace_slam.io.folder import open_sequence
     from regrace_slam.objects.extractor import uses_labels
-    from regrace_slam.outputs import clear_run_outputs, write_outputs
-    from regrace_slam.pipeline import SlamPipeline
+    from regrace_slam.outputs import run_to_folder
 
     output_folder(out)
     cfg = configured(config_file, weights, preset)
@@ -120,33 +119,27 @@ def run_slam(
     mode = "labels" if uses_labels(sequence, cfg.input) else "label-free objects"
     source = f", odometry from {odometry[0]}" if odometry is not None else ""
     console.print(f"[bold]regrace-slam run[/] {sequence_dir} -> {out}  ({n} scans, {mode}{source})")
-    if not resume:
-        clear_run_outputs(out)
     with _progress() as progress:
         task = progress.add_task("SLAM", total=n, rate="", info="")
+        map_task = None
         start = time.perf_counter()
 
         def update(state: dict) -> None:
             rate = state["scans"] / max(time.perf_counter() - start, 1e-9)
-            progress.update(
-                task,
-                completed=state["scans"],
-                rate=f"{rate:.1f} scans/s",
-                info=f"{state['submaps']} submaps, {state['loops']} loops",
-            )
+            info = f"{state['submaps']} submaps, {state['loops']} loops"
+            progress.update(task, completed=state["scans"], rate=f"{rate:.1f} scans/s", info=info)
 
-        pipeline = SlamPipeline(cfg, out_dir=out, resume=resume, progress=update)
-        result = pipeline.run(sequence, max_scans=n, odometry=odometry_poses)
-        progress.update(task, completed=n)
-        map_task = progress.add_task("map", total=n, rate="", info="") if write_map else None
-        metrics = write_outputs(
-            out,
-            result,
-            result.config,
-            sequence,
-            write_map=write_map,
-            progress=(lambda k: progress.advance(map_task, k)) if write_map else None,
+        def mapped(k: int) -> None:
+            nonlocal map_task
+            if map_task is None:
+                progress.update(task, completed=n)
+                map_task = progress.add_task("map", total=n, rate="", info="")
+            progress.advance(map_task, k)
+
+        _, metrics = run_to_folder(
+            sequence, out, cfg, resume, n, odometry_poses, write_map, update, mapped if write_map else None
         )
+        progress.update(task, completed=n)
     console.print(metrics_table(metrics))
     console.print(f"outputs in {out}")
     return metrics

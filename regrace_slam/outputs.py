@@ -218,3 +218,28 @@ def write_outputs(
             info["dataloader"] = sequence.loader_options
         atomic_write_text(out / RUN_INFO, json.dumps(info, indent=2) + "\n")
     return metrics
+
+
+def run_to_folder(
+    sequence,
+    out: str | Path,
+    cfg: Config,
+    resume: bool = False,
+    max_scans: int | None = None,
+    odometry: np.ndarray | None = None,
+    write_map: bool = True,
+    progress=None,
+    map_progress=None,
+) -> tuple[SlamResult, dict]:
+    """A whole run into ``out`` as ``regrace-slam run`` makes it: the folder's earlier outputs
+    cleared (unless ``resume``, which reuses its caches), SLAM, then every output file. Returns the
+    result and the metrics. ``progress`` is ``SlamPipeline``'s, ``map_progress`` ``write_map``'s."""
+    from regrace_slam.pipeline import SlamPipeline
+
+    out = Path(out)
+    if not resume:
+        clear_run_outputs(out)
+    pipeline = SlamPipeline(cfg, out_dir=out, resume=resume, progress=progress)
+    result = pipeline.run(sequence, max_scans=max_scans, odometry=odometry)
+    metrics = write_outputs(out, result, result.config, sequence, write_map=write_map, progress=map_progress)
+    return result, metrics

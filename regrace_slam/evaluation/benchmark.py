@@ -174,16 +174,12 @@ def _positions_xy(poses: np.ndarray) -> list[list[float]]:
 
 def _slam(task: Task, cfg: Config, cpus: int) -> tuple[dict, dict]:
     from regrace_slam.io.folder import open_sequence
-    from regrace_slam.outputs import clear_run_outputs, write_outputs
-    from regrace_slam.pipeline import SlamPipeline
+    from regrace_slam.outputs import run_to_folder
 
     if cfg.odometry.max_num_threads == 0:  # KISS-ICP's pool: the task's CPUs, not the node's
         cfg.odometry.max_num_threads = cpus
     sequence = open_sequence(task.sequence_dir, **cfg.input.reader_options())
-    if not task.resume:
-        clear_run_outputs(task.folder)
-    result = SlamPipeline(cfg, out_dir=task.folder, resume=task.resume).run(sequence)
-    metrics = write_outputs(task.folder, result, result.config, sequence, write_map=task.options.write_map)
+    result, metrics = run_to_folder(sequence, task.folder, cfg, task.resume, write_map=task.options.write_map)
     trajectories = {"odometry": _positions_xy(result.odometry), "slam": _positions_xy(result.slam)}
     if result.ground_truth is not None:
         trajectories["ground_truth"] = _positions_xy(result.ground_truth)
