@@ -12,7 +12,7 @@ from typing import Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from regrace_slam.errors import InputError
 
@@ -165,9 +165,18 @@ class TrainingConfig(Section):
 
 # Default revisit thresholds on the consistency score, per matching (LoopConfig.threshold = None).
 REVISIT_THRESHOLD = {"mutual": 5.0, "nearest": 40.0}
+# What ``loops.method: paper`` fixes: the REGRACE paper's loop stage (and its reference code's).
+PAPER_LOOPS = {"matching": "mutual", "object_features": "riconv", "nearest_within": 1.0}
 
 
 class LoopConfig(Section):
+    method: Literal["tuned", "paper"] = Field(
+        "tuned",
+        description="paper: the REGRACE paper's loop stage as a whole (mutual nearest neighbours on "
+        "RIConv++ features, RANSAC on the object centres, the highest consistency score wins); it "
+        "sets matching, object_features and nearest_within, and refuses other values for them. "
+        "tuned: those three as set (docs/loop-closure.md compares the two)",
+    )
     time_exclusion_s: float = Field(30.0, ge=0)
     top_k: int = Field(20, ge=1)
     matching: Literal["nearest", "mutual"] = Field(
@@ -203,6 +212,16 @@ class LoopConfig(Section):
         "model places nearest wins; 1: the highest score alone (the reference's rule)",
     )
     seed: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _paper_method(self) -> LoopConfig:
+        if self.method != "paper":
+            return self
+        for key, value in PAPER_LOOPS.items():
+            if key in self.model_fields_set and getattr(self, key) != value:
+                raise ValueError(f"method paper fixes {key} to {value!r}; leave it out or use method tuned")
+            object.__setattr__(self, key, value)  # not an assignment: no validation again
+        return self
 
     @property
     def revisit_threshold(self) -> float:

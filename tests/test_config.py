@@ -51,3 +51,20 @@ def test_configuration_reference_in_docs_is_the_live_tree():
 
     doc = Path(__file__).resolve().parents[1] / "docs" / "configuration.md"
     assert doc.read_text() == config_reference(preset_config("reference"), preset_config("cpu"))
+
+
+def test_paper_loop_method_sets_the_papers_loop_stage_and_refuses_others(tmp_path):
+    from regrace_slam.config import ConfigError, LoopConfig, load_config
+
+    paper = LoopConfig(method="paper")
+    assert (paper.matching, paper.object_features, paper.nearest_within) == ("mutual", "riconv", 1.0)
+    assert paper.revisit_threshold == 5.0
+    cfg = Config()
+    cfg.loops.method = "paper"  # by assignment too
+    assert cfg.loops.matching == "mutual"
+    f = tmp_path / "paper.yaml"
+    f.write_text("loops: {method: paper, matching: nearest}\n")
+    with pytest.raises(ConfigError, match="method paper fixes matching"):
+        load_config(f)
+    f.write_text("loops: {method: paper, top_k: 10}\n")  # the rest stays free
+    assert load_config(f).loops.top_k == 10 and load_config(f).loops.matching == "mutual"
