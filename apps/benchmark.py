@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from apps.options import list_options_command
+from apps.options import CONFIG_OPTION, WEIGHTS_OPTION, list_options_command
 from apps.progress import progress_bar
 
 console = Console()
@@ -70,12 +70,8 @@ def register(app: typer.Typer) -> None:
             "--address",
             help="join this Ray cluster; DATASET and --out must be at the same paths on every node",
         ),
-        config: Path = typer.Option(
-            None, "--config", "-c", help="YAML configuration (see 'regrace-slam config')"
-        ),
-        weights: Path = typer.Option(
-            None, "--weights", "-w", help="network weights (default: the shipped ones)"
-        ),
+        config: Path = CONFIG_OPTION,
+        weights: Path = WEIGHTS_OPTION,
         resume: bool = typer.Option(
             False, "--resume", help="reuse every task already finished on the same inputs"
         ),

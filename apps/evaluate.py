@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from apps.options import CONFIG_OPTION, WEIGHTS_OPTION
 from apps.progress import progress_bar
 from apps.run import dataloader_opt, meta_opt, sequence_opt, topic_opt
 from regrace_slam.errors import InputError
@@ -196,16 +197,14 @@ def register(app: typer.Typer) -> None:
         ..., help="KITTI sequence folder with ground-truth poses, or a dataloader's data that has them"
     )
     out_opt = typer.Option(..., "--out", "-o", help="output folder")
-    cfg_opt = typer.Option(None, "--config", "-c", help="YAML configuration (see 'regrace-slam config')")
-    w_opt = typer.Option(None, "--weights", "-w", help="network weights (default: the shipped ones)")
     stride_opt = typer.Option(0.0, "--stride", min=0.0, help="metres between submaps; 0: one per scan")
 
     @evaluate.command("place-recognition")
     def place_recognition_command(
         sequence_dir: Path = seq_arg,
         out: Path = out_opt,
-        config: Path = cfg_opt,
-        weights: Path = w_opt,
+        config: Path = CONFIG_OPTION,
+        weights: Path = WEIGHTS_OPTION,
         stride: float = stride_opt,
         dataloader: str = dataloader_opt,
         sequence: str = sequence_opt,
@@ -222,8 +221,8 @@ def register(app: typer.Typer) -> None:
     def registration_command(
         sequence_dir: Path = seq_arg,
         out: Path = out_opt,
-        config: Path = cfg_opt,
-        weights: Path = w_opt,
+        config: Path = CONFIG_OPTION,
+        weights: Path = WEIGHTS_OPTION,
         stride: float = stride_opt,
         min_gap: float = typer.Option(
             None,
@@ -248,8 +247,8 @@ def register(app: typer.Typer) -> None:
     def drift_command(
         sequence_dir: Path = typer.Argument(..., help="sequence folder with ground-truth poses"),
         out: Path = out_opt,
-        config: Path = cfg_opt,
-        weights: Path = w_opt,
+        config: Path = CONFIG_OPTION,
+        weights: Path = WEIGHTS_OPTION,
         levels: str = typer.Option("0.25,0.5,1,2,4", "--levels", help="added drift, KITTI t_err in %"),
         seed: int = typer.Option(0, "--seed", help="seed of the drift (and of the wrong loops)"),
         false_loops: float = typer.Option(

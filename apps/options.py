@@ -1,9 +1,14 @@
-"""List options written the way KITTI users write sequence lists: ``--sequences 00 02 05`` (click
-takes one value per occurrence of an option, ``--sequences 00 --sequences 02``; both forms work)."""
+"""Options shared by the commands, and list options written the way KITTI users write sequence
+lists: ``--sequences 00 02 05`` (click takes one value per occurrence of an option, ``--sequences 00
+--sequences 02``; both forms work)."""
 
 from __future__ import annotations
 
+import typer
 from typer.core import TyperCommand
+
+CONFIG_OPTION = typer.Option(None, "--config", "-c", help="YAML configuration (see 'regrace-slam config')")
+WEIGHTS_OPTION = typer.Option(None, "--weights", "-w", help="network weights (default: the shipped ones)")
 
 
 def spread_list_options(args: list[str], names: tuple[str, ...]) -> list[str]:

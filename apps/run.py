@@ -14,6 +14,7 @@ from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
+from apps.options import CONFIG_OPTION, WEIGHTS_OPTION
 from apps.progress import progress_bar
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import output_folder
@@ -152,12 +153,8 @@ def register(app: typer.Typer) -> None:
             ..., help="KITTI sequence folder (SEQ/velodyne/...), a folder of scans, or a dataloader's data"
         ),
         out: Path = typer.Option(..., "--out", "-o", help="output folder"),
-        config: Path = typer.Option(
-            None, "--config", "-c", help="YAML configuration (see 'regrace-slam config')"
-        ),
-        weights: Path = typer.Option(
-            None, "--weights", "-w", help="network weights (default: the shipped ones)"
-        ),
+        config: Path = CONFIG_OPTION,
+        weights: Path = WEIGHTS_OPTION,
         labels: str = typer.Option(
             None, "--labels", help="gt | predicted | none (default: the sequence's own)"
         ),

@@ -186,18 +186,23 @@ def _slam(task: Task, cfg: Config, cpus: int) -> tuple[dict, dict]:
     return metrics, {"trajectories": trajectories}
 
 
+def _evaluation_submaps(task: Task, cfg: Config, cpus: int):
+    """The sequence and its described submaps, as both loop-closure evaluations take them."""
+    from regrace_slam.evaluation.loop_closure import describe_evaluation_submaps, open_evaluation_sequence
+
+    sequence = open_evaluation_sequence(task.sequence_dir, cfg)
+    return sequence, describe_evaluation_submaps(sequence, cfg, task.options.stride_m, threads=cpus)
+
+
 def _place_recognition(task: Task, cfg: Config, cpus: int) -> tuple[dict, dict]:
     from regrace_slam.evaluation.loop_closure import (
         RADII_M,
-        describe_evaluation_submaps,
         evaluate_place_recognition_run,
-        open_evaluation_sequence,
         place_recognition_report,
         write_place_recognition,
     )
 
-    sequence = open_evaluation_sequence(task.sequence_dir, cfg)
-    subs = describe_evaluation_submaps(sequence, cfg, task.options.stride_m, threads=cpus)
+    sequence, subs = _evaluation_submaps(task, cfg, cpus)
     run = evaluate_place_recognition_run(subs, cfg, RADII_M)
     report = place_recognition_report(sequence, subs, run, cfg, task.options.stride_m, task.options.weights)
     write_place_recognition(task.folder, report, run, Path(sequence.root).name)
@@ -206,15 +211,12 @@ def _place_recognition(task: Task, cfg: Config, cpus: int) -> tuple[dict, dict]:
 
 def _registration(task: Task, cfg: Config, cpus: int) -> tuple[dict, dict]:
     from regrace_slam.evaluation.loop_closure import (
-        describe_evaluation_submaps,
         evaluate_registration_run,
-        open_evaluation_sequence,
         registration_report,
         write_registration,
     )
 
-    sequence = open_evaluation_sequence(task.sequence_dir, cfg)
-    subs = describe_evaluation_submaps(sequence, cfg, task.options.stride_m, threads=cpus)
+    sequence, subs = _evaluation_submaps(task, cfg, cpus)
     run = evaluate_registration_run(subs, cfg, 20.0, None, task.options.max_pairs)
     report = registration_report(sequence, subs, run, cfg, task.options.stride_m, task.options.weights, None)
     write_registration(task.folder, report, run, Path(sequence.root).name)
