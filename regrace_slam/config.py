@@ -389,6 +389,25 @@ class SimulationConfig(Section):
     vertical_bias_deg: float = Field(0.205, description="mean error of the calibrated beam elevations")
     vertical_bias_spread_deg: float = Field(0.03, ge=0)
     dropout: float = Field(0.015, ge=0, lt=1, description="random loss of returns")
+    foliage_depth_m: float = Field(
+        0.5, ge=0,
+        description="mean depth inside foliage at which a return comes back, drawn anew each sweep "
+        "(0: leaves are solid surfaces). A beam's mean free path in a leafy crown is about 2 m (leaf "
+        "area density 1 m2/m3, G = 0.5); the simulator's leaf clumps are the crown's dense parts",
+    )
+    glazing: float = Field(
+        0.3, ge=0, le=0.5,
+        description="share of facade area that is window glass (residential streets: 0.2-0.4): half of "
+        "its hits return nothing, the rest come back from the room behind (0: no glass)",
+    )
+    sweep_compensation: float | None = Field(
+        None, ge=0, le=1.5,
+        description="scans as a recording compensated from its own motion estimate, as KITTI's are: the "
+        "share of each sweep's motion it removed (1: all of it; None: raw sweeps, which a run deskews)",
+    )
+    sweep_compensation_spread: float = Field(
+        0.0, ge=0, description="how far that share wanders from scan to scan (a standard deviation)"
+    )
     traffic: bool = Field(True, description="oncoming moving vehicles")
     plot: bool = Field(True, description="write a top-down PNG of the world and route")
 

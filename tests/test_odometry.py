@@ -121,13 +121,15 @@ def test_preparing_in_another_process_changes_nothing(tmp_path, simulated_dir):
 def test_deskewing_removes_the_drift_of_raw_sweeps():
     """The simulator's sweeps are raw, like a spinning LiDAR's (each column fired at its own time while
     the car moves): registered as they are, they bend the trajectory. Deskewed with the constant-velocity
-    prediction, the drift over 40 scans (25 m) must be several times smaller."""
+    prediction, the drift over 40 scans (25 m) must be several times smaller. The sensor's other errors
+    and the see-through surfaces are off, so that the skew is what is measured."""
     from regrace_slam.config import SimulationConfig
     from regrace_slam.io.kitti import Frame
     from regrace_slam.simulation.generate import build_scenario, lidar_model
     from regrace_slam.simulation.sensor import LidarSimulator
 
-    sim_cfg = SimulationConfig(seed=0, vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0)
+    sim_cfg = SimulationConfig(seed=0, vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0,
+                               foliage_depth_m=0.0, glazing=0.0)
     world, traj, _, _ = build_scenario(sim_cfg, route="tiny")
     sim = LidarSimulator(world, lidar_model(sim_cfg), seed=0)
     first, last = 20, 60

@@ -36,7 +36,8 @@ def lidar_model(cfg: SimulationConfig) -> LidarModel:
         azimuth_steps=cfg.azimuth_steps, rate_hz=cfg.rate_hz, max_range_m=cfg.max_range_m,
         min_range_m=cfg.min_range_m, range_noise_m=cfg.range_noise_m, beam_range_bias_m=cfg.beam_range_bias_m,
         vertical_bias_deg=cfg.vertical_bias_deg, vertical_bias_spread_deg=cfg.vertical_bias_spread_deg,
-        dropout=cfg.dropout,
+        dropout=cfg.dropout, foliage_depth_m=cfg.foliage_depth_m, glazing=cfg.glazing,
+        sweep_compensation=cfg.sweep_compensation, sweep_compensation_spread=cfg.sweep_compensation_spread,
     )
 
 
@@ -129,8 +130,9 @@ def build_scenario(
             "beams": 64,
             **{k: getattr(cfg, k) for k in (
                 "azimuth_steps", "rate_hz", "max_range_m", "min_range_m", "range_noise_m",
-                "beam_range_bias_m", "vertical_bias_deg", "vertical_bias_spread_deg", "dropout")},
-            "deskewed": False,
+                "beam_range_bias_m", "vertical_bias_deg", "vertical_bias_spread_deg", "dropout",
+                "foliage_depth_m", "glazing", "sweep_compensation", "sweep_compensation_spread")},
+            "deskewed": cfg.sweep_compensation is not None,
         },
     }
     return world, traj, tr, info

@@ -3,7 +3,10 @@
 The scan keeps the imperfections that make real odometry drift: every column is fired from the pose
 at its own time in the 0.1 s sweep (no deskewing, like raw KITTI), the true beam elevations differ
 from the calibrated ones by ~0.2 deg (so points come out slightly low, as in KITTI's scans), each beam
-has a small range offset, ranges carry 2 cm noise, and weak returns (dark, far, grazing) drop out."""
+has a small range offset, ranges carry 2 cm noise, and weak returns (dark, far, grazing) drop out.
+Two kinds of surface give returns that no two sweeps repeat: foliage, where a beam stops at whatever
+leaf its footprint meets inside the crown, and window glass, which most of the beam passes through
+(to a room behind it, or to nothing the sensor detects)."""
 
 from __future__ import annotations
 
@@ -14,7 +17,13 @@ import open3d as o3d
 
 from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT, Mesh
 from regrace_slam.simulation.trajectory import Trajectory
-from regrace_slam.simulation.world import World
+from regrace_slam.simulation.world import BUILDING, VEGETATION, World
+
+FLOOR_HEIGHT_M = 3.0
+WINDOW_BAND_M = (0.9, 2.4)  # sill and head of a floor's windows above its floor: half of its height
+WINDOW_BAY_M = 2.6  # facade width per window
+GLASS_NO_RETURN = 0.5  # glass hits with nothing detected (specular reflection, a dark room)
+ROOM_DEPTH_M = (0.5, 5.0)  # where the rest come back from behind the glass
 
 
 def hdl64e_elevations() -> np.ndarray:
@@ -34,6 +43,10 @@ class LidarModel:
     vertical_bias_spread_deg: float = 0.03  # beam-to-beam spread of that error
     dropout: float = 0.015  # random loss of returns
     detection_threshold: float = 0.012  # weakest return power (reflectivity * sqrt(cos) / (r / 50 m)^2)
+    foliage_depth_m: float = 0.5  # mean depth inside foliage at which a return comes back
+    glazing: float = 0.3  # share of facade area that is window glass
+    sweep_compensation: float | None = None  # share of a sweep's motion the recording removes (None: raw)
+    sweep_compensation_spread: float = 0.0  # how much that share wanders from scan to scan
 
 
 @dataclass
@@ -47,6 +60,7 @@ class RawScan:
     semantic: np.ndarray  # (R,) uint16
     instance: np.ndarray  # (R,) uint16
     reflectivity: np.ndarray  # (R,) float32
+    column_motion: np.ndarray | None = None  # (A, 4, 4): a column's frame in the scan's, as compensated
 
 
 def _mesh_scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
@@ -76,6 +90,15 @@ class LidarSimulator:
         azimuth = np.pi - 2 * np.pi * self.sweep_fraction
         self.dir_true = self._directions(azimuth, nominal + bias).astype(np.float32)
         self.dir_nominal = self._directions(azimuth, nominal).reshape(-1, 3).astype(np.float32)
+        # The compensated share wanders smoothly (a few seconds) about its mean: a fixed sum of sines.
+        self._wander = (rng.uniform(0.05, 0.4, 8), rng.uniform(0, 2 * np.pi, 8))
+
+    def compensated_share(self, t: float) -> float:
+        """The share of the sweep's motion that the recording removed from the scan at time ``t``."""
+        m = self.model
+        freq, phase = self._wander
+        wander = np.sqrt(2.0 / len(freq)) * np.sin(2 * np.pi * freq * t + phase).sum()
+        return float(m.sweep_compensation + m.sweep_compensation_spread * wander)
 
     @staticmethod
     def _directions(azimuth: np.ndarray, elevation: np.ndarray) -> np.ndarray:
@@ -114,7 +137,47 @@ class LidarSimulator:
                 t_hit[nearer], normal[nearer] = t2[nearer], n2[nearer]
                 semantic[nearer], instance[nearer] = movers.semantic[p2], movers.instance[p2]
                 refl[nearer] = movers.reflectivity[p2]
-        return RawScan(index, rays, t_hit, normal, semantic, instance, refl)
+        motion = None
+        if m.sweep_compensation is not None:
+            # A recording compensated from its own motion estimate: each column moved into the scan's
+            # frame as if the car had covered that share of its real motion since the scan's time.
+            share = self.compensated_share(t_ref)
+            seen = trajectory.poses_at(t_ref + share * (col_times - t_ref))
+            ref = trajectory.poses_at(np.array([t_ref]))[0]
+            motion = (np.linalg.inv(ref)[None] @ seen).astype(np.float32)
+        return RawScan(index, rays, t_hit, normal, semantic, instance, refl, motion)
+
+    def _on_glass(self, hit: np.ndarray, normal: np.ndarray, instance: np.ndarray) -> np.ndarray:
+        """Which facade hits land on a window: per floor a band of half its height, across the
+        facade windows of ``glazing / 0.5`` of each bay, the bays' phase set by the building."""
+        wall = np.abs(normal[:, 2]) < 0.3
+        horizontal = np.linalg.norm(normal[:, :2], axis=1) + 1e-9
+        along = (hit[:, 0] * -normal[:, 1] + hit[:, 1] * normal[:, 0]) / horizontal
+        phase = np.modf(instance.astype(np.float64) * 0.6180339887)[0] * WINDOW_BAY_M
+        width = min(self.model.glazing / 0.5, 1.0) * WINDOW_BAY_M
+        height = hit[:, 2] - self.world.layout.surface_at(hit[:, :2])
+        in_floor = np.mod(height, FLOOR_HEIGHT_M)
+        return (wall & (height > WINDOW_BAND_M[0]) & (in_floor > WINDOW_BAND_M[0])
+                & (in_floor < WINDOW_BAND_M[1]) & (np.mod(along + phase, WINDOW_BAY_M) < width))
+
+    def _unrepeatable(self, raw: RawScan, idx: np.ndarray, r: np.ndarray, semantic: np.ndarray,
+                      rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Ranges past foliage and glass, and which returns glass loses: drawn anew each sweep."""
+        m = self.model
+        r = r.copy()
+        lost = np.zeros(r.size, dtype=bool)
+        if m.foliage_depth_m > 0:
+            leaf = np.flatnonzero(semantic == VEGETATION)
+            r[leaf] += rng.exponential(m.foliage_depth_m, leaf.size).astype(np.float32)
+        if m.glazing > 0:
+            facade = np.flatnonzero(semantic == BUILDING)
+            hit = raw.rays[idx[facade], :3] + r[facade, None] * raw.rays[idx[facade], 3:]
+            glass = facade[self._on_glass(hit, raw.normal[idx[facade]], raw.instance[idx[facade]])]
+            gone = rng.random(glass.size) < GLASS_NO_RETURN
+            lost[glass[gone]] = True
+            behind = glass[~gone]
+            r[behind] += rng.uniform(*ROOM_DEPTH_M, behind.size).astype(np.float32)
+        return r, lost
 
     def finish(self, raw: RawScan) -> tuple[np.ndarray, np.ndarray]:
         """Returns of a cast scan: (N, 4) float32 x, y, z, intensity in the sensor frame, and (N,)
@@ -137,7 +200,12 @@ class LidarSimulator:
         power = refl * np.sqrt(cos_inc) / (r / 50.0) ** 2
         thr = m.detection_threshold
         p_detect = (1.0 - m.dropout) / (1.0 + np.exp(-(power - thr) / (0.25 * thr)))
-        keep = np.flatnonzero(rng.random(r.size, dtype=np.float32) < p_detect)
+        detected = rng.random(r.size, dtype=np.float32) < p_detect
+        if m.foliage_depth_m > 0 or m.glazing > 0:
+            surface_rng = np.random.default_rng([self.seed, raw.index, 1])
+            r, lost = self._unrepeatable(raw, idx, r, semantic, surface_rng)
+            detected &= ~lost & (r <= m.max_range_m)  # a room or a leaf past the range: no return
+        keep = np.flatnonzero(detected)
         noise = rng.standard_normal(r.size, dtype=np.float32)
         r_meas = r + m.range_noise_m * noise + self.beam_range_bias[idx % 64]
         intensity = refl * (0.35 + 0.65 * cos_inc) * (1.0 - 0.25 * r / m.max_range_m)
@@ -145,6 +213,9 @@ class LidarSimulator:
 
         points = np.empty((keep.size, 4), dtype=np.float32)
         points[:, :3] = self.dir_nominal[idx[keep]] * r_meas[keep, None]
+        if raw.column_motion is not None:
+            motion = raw.column_motion[idx[keep] // 64]
+            points[:, :3] = np.einsum("nij,nj->ni", motion[:, :3, :3], points[:, :3]) + motion[:, :3, 3]
         points[:, 3] = np.clip(intensity[keep], 0.0, 0.99)
         labels = semantic[keep].astype(np.uint32) | (instance[keep].astype(np.uint32) << 16)
         return points, labels

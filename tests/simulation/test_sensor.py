@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from regrace_slam.config import SimulationConfig
 from regrace_slam.semantics import RAW_NAMES
@@ -45,9 +46,11 @@ def test_points_come_out_at_the_calibrated_beam_elevations(tiny_simulator):
 
 
 def test_static_scan_lies_on_the_world_surfaces(tiny_scenario):
-    """With the car at rest and no calibration error, points mapped by the pose lie on the mesh."""
+    """With the car at rest, no calibration error and no see-through surfaces, points mapped by the
+    pose lie on the mesh."""
     world, traj, _, _ = tiny_scenario
-    cfg = SimulationConfig(seed=0, vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0, beam_range_bias_m=0.0)
+    cfg = SimulationConfig(seed=0, vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0, beam_range_bias_m=0.0,
+                           foliage_depth_m=0.0, glazing=0.0)
     sim = LidarSimulator(world, lidar_model(cfg), seed=0)
     pose = traj.scan_poses()[30]
     still = Trajectory(np.array([0.0, 1.0]), np.stack([pose, pose]), np.array([0.5]))
@@ -93,3 +96,72 @@ def test_consecutive_scans_register_to_the_ground_truth_motion(tiny_simulator):
         assert np.linalg.norm(err[:3, 3]) < 0.05, f"scan {i}: ICP off ground truth by {err[:3, 3]}"
         angle = np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1)))
         assert angle < 0.2
+
+
+def _surface_distances(world, pose, points) -> np.ndarray:
+    world_pts = (points[:, :3] @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(world.mesh.vertices), o3d.core.Tensor(world.mesh.faces))
+    return scene.compute_distance(o3d.core.Tensor(world_pts)).numpy()
+
+
+def test_foliage_and_glass_give_returns_no_two_sweeps_repeat(tiny_scenario):
+    """Leaves return from inside the crown and windows lose or pass half their hits; every other
+    surface is where it was, and two sweeps from the same pose differ only there."""
+    world, traj, _, _ = tiny_scenario
+    exact = dict(vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0, beam_range_bias_m=0.0,
+                 range_noise_m=0.0, dropout=0.0)
+    pose = traj.scan_poses()[30]
+    still = Trajectory(np.array([0.0, 1.0]), np.stack([pose, pose]), np.array([0.5, 0.5]))
+    solid = LidarSimulator(world, lidar_model(SimulationConfig(**exact, foliage_depth_m=0.0, glazing=0.0)), 0)
+    leafy = LidarSimulator(world, lidar_model(SimulationConfig(**exact, foliage_depth_m=0.5, glazing=0.3)), 0)
+    base_pts, base_lab = solid.scan(still, 0)
+    sweeps = [leafy.scan(still, k) for k in (0, 1)]
+    pts, lab = sweeps[0]
+    sem, base_sem = lab & 0xFFFF, base_lab & 0xFFFF
+    # Glass: about glazing / 2 of the facade's hits are lost (windows cover 0.3 of its area).
+    lost = 1.0 - (sem == 50).sum() / (base_sem == 50).sum()
+    assert 0.08 < lost < 0.25
+    assert (sem != 50).sum() == (base_sem != 50).sum()
+    dist = _surface_distances(world, pose, pts)
+    leaf = sem == 70
+    assert np.median(dist[leaf]) > 0.05  # inside the clumps, off their surfaces
+    ranges = [np.linalg.norm(p[:, :3], axis=1).mean() for p in (pts[leaf], base_pts[base_sem == 70])]
+    deeper = ranges[0] - ranges[1]
+    assert 0.35 < deeper < 0.65  # 0.5 m further along the beam on average
+    other = ~np.isin(sem, (50, 70))
+    assert np.percentile(dist[other], 99) < 0.02
+    facade = dist[sem == 50]
+    assert 0.03 < np.mean(facade > 0.3) < 0.3  # the returns from rooms behind the windows
+    # The same pose, the next sweep: solid leaves come back where they were, foliage elsewhere.
+    def leaf_gap(a, b):
+        first, second = (p[(lab & 0xFFFF) == 70, :3] for p, lab in (a, b))
+        return np.median(cKDTree(second).query(first)[0])
+
+    assert leaf_gap(solid.scan(still, 0), solid.scan(still, 1)) < 0.005
+    assert leaf_gap(sweeps[0], sweeps[1]) > 0.03
+
+
+def test_compensated_sweeps_move_each_column_to_the_scans_moment(tiny_scenario):
+    """``sweep_compensation: 1`` writes each column as seen from the scan's pose (KITTI's style);
+    0 leaves the raw sweep; the share in between moves the columns by that share of the motion."""
+    world, traj, _, _ = tiny_scenario
+    raw = LidarSimulator(world, lidar_model(SimulationConfig(seed=0)), 0)
+    full = LidarSimulator(world, lidar_model(SimulationConfig(seed=0, sweep_compensation=1.0)), 0)
+    none = LidarSimulator(world, lidar_model(SimulationConfig(seed=0, sweep_compensation=0.0)), 0)
+    i = 60
+    p_raw, l_raw = raw.scan(traj, i)
+    p_full, l_full = full.scan(traj, i)
+    p_none, _ = none.scan(traj, i)
+    assert np.array_equal(l_raw, l_full)
+    assert np.allclose(p_none[:, :3], p_raw[:, :3], atol=1e-4)
+    pose = traj.scan_poses()[i]
+    assert np.linalg.norm(traj.scan_poses()[i + 1][:3, 3] - pose[:3, 3]) > 0.3, "the car should move here"
+    # Exactly compensated, a static scan lies on the world's surfaces from the scan's pose.
+    exact = dict(vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0, beam_range_bias_m=0.0,
+                 foliage_depth_m=0.0, glazing=0.0)
+    comp = LidarSimulator(world, lidar_model(SimulationConfig(seed=0, sweep_compensation=1.0, **exact)), 0)
+    skew = LidarSimulator(world, lidar_model(SimulationConfig(seed=0, **exact)), 0)
+    on_surface = np.percentile(_surface_distances(world, pose, comp.scan(traj, i)[0]), 90)
+    skewed = np.percentile(_surface_distances(world, pose, skew.scan(traj, i)[0]), 90)
+    assert on_surface < 0.05 < skewed

@@ -1,0 +1,88 @@
+"""How much KISS-ICP drift each of the simulator's sensor and surface effects adds: one replica of a
+real route per setting (the same world and route every time: only the setting changes), registered
+with the odometry exactly as ``regrace-slam run`` configures it (KISS-ICP's defaults, the simulator's
+raw sweeps deskewed), scored against the route.
+
+    python benchmarks/bench_sim_drift.py --out /tmp/simdrift --scans 800 \\
+        --setting defaults \\
+        --setting foliage=foliage_depth_m:0.5 \\
+        --setting glass=glazing:0.3 \\
+        --setting both=foliage_depth_m:0.5,glazing:0.3
+
+A setting is NAME or NAME=KEY:VALUE,... over ``simulation`` (its keys are in docs/configuration.md).
+The route defaults to KITTI 00's ground truth in ../shared; ``--reuse`` keeps replicas already
+written. Prints KITTI t_err (%), r_err (deg/100 m) and ATE (m) per setting, and each one's ratio to
+the first setting's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from regrace_slam.config import OdometryConfig, SimulationConfig  # noqa: E402
+from regrace_slam.evaluation.trajectory import ate_rmse, kitti_errors  # noqa: E402
+from regrace_slam.io.kitti import KittiSequence  # noqa: E402
+from regrace_slam.odometry import run_odometry  # noqa: E402
+from regrace_slam.simulation.generate import simulate  # noqa: E402
+
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
+
+
+def parse_setting(text: str) -> tuple[str, dict]:
+    name, _, body = text.partition("=")
+    values = {}
+    for item in filter(None, body.split(",")):
+        key, _, value = item.partition(":")
+        values[key.strip()] = float(value) if value.strip().lower() not in ("true", "false") else (
+            value.strip().lower() == "true")
+    return name, values
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--trajectory", type=Path, default=KITTI / "poses" / "00.txt")
+    ap.add_argument("--calib", type=Path, default=None)
+    ap.add_argument("--scans", type=int, default=800)
+    ap.add_argument("--setting", action="append", default=None)
+    ap.add_argument("--reuse", action="store_true")
+    args = ap.parse_args()
+    settings = [parse_setting(s) for s in (args.setting or ["defaults"])]
+    rows = []
+    for name, values in settings:
+        cfg = SimulationConfig.model_validate({**SimulationConfig().model_dump(), **values, "plot": False})
+        root = args.out / name / "sequences" / cfg.sequence
+        t0 = time.perf_counter()
+        if not (args.reuse and (root / "poses.txt").is_file()):
+            simulate(args.out / name, cfg, trajectory_file=args.trajectory, calib_file=args.calib,
+                     max_scans=args.scans)
+        t_sim = time.perf_counter() - t0
+        seq = KittiSequence(root)
+        t0 = time.perf_counter()
+        est = run_odometry(seq, OdometryConfig())
+        t_odo = time.perf_counter() - t0
+        gt = seq.gt_poses[: len(est)]
+        t_err, r_err = kitti_errors(est, gt, seq.calib)
+        ate = ate_rmse(est, gt)
+        points = np.mean([len(seq.frame(i).points) for i in range(0, len(seq), max(len(seq) // 20, 1))])
+        rows.append((name, values, t_err, r_err, ate))
+        print(f"[{name}] {values or 'defaults'}: {len(est)} scans, {points:.0f} points a scan, "
+              f"t_err {t_err:.3f} %, r_err {r_err:.3f} deg/100 m, ATE {ate:.3f} m "
+              f"(simulated in {t_sim:.0f} s, odometry {t_odo:.0f} s)", flush=True)
+    base = rows[0]
+    print("\n| setting | t_err % | r_err deg/100 m | ATE m | t_err / first |")
+    print("|---|---|---|---|---|")
+    for name, values, t_err, r_err, ate in rows:
+        label = ", ".join(f"`{k}: {v:g}`" for k, v in values.items()) or name
+        print(f"| {label} | {t_err:.3f} | {r_err:.3f} | {ate:.3f} | {t_err / base[2]:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
