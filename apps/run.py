@@ -14,7 +14,7 @@ from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
-from apps.options import CONFIG_OPTION, WEIGHTS_OPTION
+from apps.options import CONFIG_OPTION, WEIGHTS_OPTION, list_options_command
 from apps.progress import progress_bar
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import output_folder
@@ -100,12 +100,14 @@ def run_slam(
     preset: str = "cpu",
     odometry: tuple[Path, str, str] | None = None,
     loader: LoaderOptions | None = None,
+    priors: list[Path] | None = None,
 ) -> dict:
     from regrace_slam.io.folder import open_sequence
     from regrace_slam.objects.extractor import uses_labels
     from regrace_slam.outputs import run_to_folder
 
     output_folder(out)
+    _check_priors(priors or [], out)
     cfg = configured(config_file, weights, preset)
     if labels is not None:
         cfg.input.labels = labels
@@ -138,16 +140,48 @@ def run_slam(
             progress.advance(map_task, k)
 
         _, metrics = run_to_folder(
-            sequence, out, cfg, resume, n, odometry_poses, write_map, update, mapped if write_map else None
-        )
+            sequence, out, cfg, resume, n, odometry_poses, write_map, update,
+            mapped if write_map else None, priors,
+        )  # fmt: skip
         progress.update(task, completed=n)
     console.print(metrics_table(metrics))
+    if "sessions" in metrics:
+        console.print(sessions_line(metrics["sessions"]))
     console.print(f"outputs in {out}")
     return metrics
 
 
+def _check_priors(priors: list[Path], out: Path) -> None:
+    """Each prior a finished run folder of this format, none the output folder itself (a run clears
+    its folder's map before it writes the new one)."""
+    from regrace_slam.loops.loop_map import read_loop_map
+
+    for prior in priors:
+        if prior.resolve() == out.resolve():
+            raise InputError(prior, "a prior map cannot be the run's own output folder")
+        read_loop_map(prior)
+
+
+def sessions_line(sessions: dict) -> str:
+    loops = sessions["loops"]
+
+    def fmt(v, spec=".3f"):
+        return "n/a" if v is None else format(v, spec)
+
+    counts = f"{loops['accepted']} / {fmt(loops['true'], 'd')} / {fmt(loops['false'], 'd')}"
+    priors = ", ".join(sessions["priors"])
+    placed = sessions["placed"]
+    if placed is None:
+        return f"priors {priors}: not relocalized ({loops['candidates']} cross-session candidates)"
+    return (
+        f"priors {priors}: relocalized at scan {placed['scan']} ({placed['distance_m']:.0f} m driven); "
+        f"cross-session loops accepted / true / false {counts}; "
+        f"ATE in the prior map's frame {fmt(sessions['ate_in_prior_frame_m'])} m"
+    )
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("run")
+    @app.command("run", cls=list_options_command("--prior"))
     def run_command(
         sequence_dir: Path = typer.Argument(
             ..., help="KITTI sequence folder (SEQ/velodyne/...), a folder of scans, or a dataloader's data"
@@ -173,6 +207,12 @@ def register(app: typer.Typer) -> None:
         sequence: str = sequence_opt,
         topic: str = topic_opt,
         meta: Path = meta_opt,
+        prior: list[Path] = typer.Option(
+            None,
+            "--prior",
+            help="run folders of earlier drives to relocalize in (one or more): cross-session loops "
+            "place this run in their frame",
+        ),
     ) -> None:
         """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs.
 
@@ -183,7 +223,9 @@ def register(app: typer.Typer) -> None:
 
         external = (odometry, odometry_format, odometry_frame) if odometry is not None else None
         loader = LoaderOptions.from_command_line(dataloader, sequence, topic, meta)
-        run_slam(sequence_dir, out, config, weights, labels, n, resume, not no_map, preset, external, loader)
+        run_slam(
+            sequence_dir, out, config, weights, labels, n, resume, not no_map, preset, external, loader, prior
+        )
 
     @app.command("demo")
     def demo_command(

@@ -212,6 +212,12 @@ class LoopConfig(Section):
         "model places nearest wins; 1: the highest score alone (the reference's rule)",
     )
     seed: int = Field(0, ge=0)
+    session_agreeing: int = Field(
+        2, ge=1,
+        description="multi-session: cross-session loops that must agree with each other (through the "
+        "odometry between them, within the back-end's drift budget) before a session is placed in a "
+        "prior map; one wrong loop alone then never moves it",
+    )
 
     @model_validator(mode="after")
     def _paper_method(self) -> LoopConfig:

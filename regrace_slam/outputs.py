@@ -15,6 +15,7 @@ from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.io.atomic import atomic_open, atomic_write_text, output_folder
 from regrace_slam.io.kitti import camera_poses_from_velo
 from regrace_slam.io.trajectory import write_kitti_poses, write_tum_poses
+from regrace_slam.loops.loop_map import LOOP_MAP
 from regrace_slam.pipeline import SlamResult
 
 
@@ -63,9 +64,38 @@ def run_metrics(result: SlamResult) -> dict:
             "false": sum(lp.is_true is False for lp in accepted) if known else None,
             "removed": len(result.removed_loops),
         },
+        **({"sessions": session_metrics(result)} if result.priors else {}),
         "timing_ms": {k: round(float(v), 3) for k, v in result.timing_ms.items()},
         "wall_s": round(float(result.wall_s), 3),
         "peak_rss_mb": round(peak_rss_mb(), 1),
+    }
+
+
+def session_metrics(result: SlamResult) -> dict:
+    """The ``sessions`` block of a run against prior maps: where it was placed in their frame, its
+    cross-session loops, and its ATE in that frame as it stands (no alignment)."""
+    from regrace_slam.evaluation.trajectory import ate_rmse, path_distances
+
+    accepted = [lp for lp in result.session_loops if lp.accepted]
+    known = result.ground_truth is not None and all(p.true_poses is not None for p in result.priors)
+    placed = None
+    if result.placed_at is not None:
+        scan = next(s.anchor_scan for s in result.submaps if s.id == result.placed_at)
+        placed = {"submap": int(result.placed_at), "scan": int(scan),
+                  "distance_m": round(float(path_distances(result.odometry)[scan]), 3)}  # fmt: skip
+    ate = None
+    if placed is not None and result.ground_truth is not None:
+        ate = float(ate_rmse(result.slam, result.ground_truth, align=False))
+    return {
+        "priors": [p.name for p in result.priors],
+        "placed": placed,
+        "loops": {
+            "candidates": len(result.session_loops),
+            "accepted": len(accepted),
+            "true": sum(bool(lp.is_true) for lp in accepted) if known else None,
+            "false": sum(lp.is_true is False for lp in accepted) if known else None,
+        },
+        "ate_in_prior_frame_m": ate if ate is None or np.isfinite(ate) else None,
     }
 
 
@@ -78,12 +108,16 @@ def write_trajectories(out: Path, stem: str, times: np.ndarray, poses: np.ndarra
         write_tum_poses(out / f"{stem}_camera.tum", times, cam)
 
 
-def write_loops_csv(path: Path, result: SlamResult) -> None:
+def write_loops_csv(path: Path, result: SlamResult, sessions: bool = False) -> None:
+    """``loops.csv`` (every in-session loop candidate), or with ``sessions`` ``sessions.csv`` (every
+    cross-session one, with the prior map it points into)."""
+    records = result.session_loops if sessions else result.loops
     with atomic_open(path, "w") as fh:
         w = csv.writer(fh)
         w.writerow(
             [
                 "query",
+                *(["prior"] if sessions else []),
                 "candidate",
                 "score",
                 "fitness",
@@ -95,10 +129,11 @@ def write_loops_csv(path: Path, result: SlamResult) -> None:
                 "reason",
             ]
         )
-        for lp in result.loops:
+        for lp in records:
             w.writerow(
                 [
                     lp.query,
+                    *([lp.prior] if sessions else []),
                     lp.candidate,
                     f"{lp.score:.4f}",
                     f"{lp.fitness:.4f}",
@@ -131,13 +166,25 @@ def write_plots(out: Path, result: SlamResult) -> None:
         if lp.accepted
     ]
     gt = result.ground_truth
+    priors, session_loops, title = None, None, f"sequence {result.sequence}: {len(loops)} loop closures"
+    if result.priors:
+        prior_pos = {(p.name, int(i)): x[:3, 3] for p in result.priors for i, x in zip(p.submap_ids, p.poses)}
+        priors = [(p.name, p.poses[:, :3, 3]) for p in result.priors]
+        session_loops = [
+            (submap_pos[lp.query], prior_pos[(lp.prior, lp.candidate)], lp.is_true is not False)
+            for lp in result.session_loops
+            if lp.accepted
+        ]
+        title += f", {len(session_loops)} cross-session"
     plot_trajectories(
         out / "trajectory.png",
-        result.odometry,
+        result.odometry if result.placed_at is None else None,
         result.slam,
         gt,
         loops,
-        title=f"sequence {result.sequence}: {len(loops)} loop closures",
+        title=title,
+        priors=priors,
+        session_loops=session_loops,
     )
     if gt is not None:
         from regrace_slam.evaluation.trajectory import path_distances
@@ -156,8 +203,8 @@ RUN_INFO = "run.json"
 RUN_OUTPUTS = (
     *(f"{stem}{suffix}" for stem in ("poses_odometry", "poses_slam")
       for suffix in (".txt", ".tum", "_camera.txt", "_camera.tum")),
-    "loops.csv", "graph.g2o", "config.yaml", "trajectory.png", "errors.png", "map.ply", "metrics.json",
-    RUN_INFO,
+    "loops.csv", "sessions.csv", "graph.g2o", "config.yaml", "trajectory.png", "errors.png", "map.ply",
+    "metrics.json", LOOP_MAP, RUN_INFO,
 )
 
 
@@ -201,6 +248,10 @@ def write_outputs(
     write_trajectories(out, "poses_odometry", result.scan_times, result.odometry, result.calib)
     write_trajectories(out, "poses_slam", result.scan_times, result.slam, result.calib)
     write_loops_csv(out / "loops.csv", result)
+    if result.priors:
+        write_loops_csv(out / "sessions.csv", result, sessions=True)
+    if result.loop_map is not None:
+        result.loop_map.save(out / LOOP_MAP)
     result.graph.to_g2o(out / "graph.g2o")
     atomic_write_text(out / "config.yaml", dump_config(cfg))
     write_plots(out, result)
@@ -230,16 +281,18 @@ def run_to_folder(
     write_map: bool = True,
     progress=None,
     map_progress=None,
+    priors: list[str | Path] | None = None,
 ) -> tuple[SlamResult, dict]:
     """A whole run into ``out`` as ``regrace-slam run`` makes it: the folder's earlier outputs
     cleared (unless ``resume``, which reuses its caches), SLAM, then every output file. Returns the
-    result and the metrics. ``progress`` is ``SlamPipeline``'s, ``map_progress`` ``write_map``'s."""
+    result and the metrics. ``progress`` is ``SlamPipeline``'s, ``map_progress`` ``write_map``'s;
+    ``priors``: run folders of earlier sessions to relocalize in."""
     from regrace_slam.pipeline import SlamPipeline
 
     out = Path(out)
     if not resume:
         clear_run_outputs(out)
-    pipeline = SlamPipeline(cfg, out_dir=out, resume=resume, progress=progress)
+    pipeline = SlamPipeline(cfg, out_dir=out, resume=resume, progress=progress, priors=priors)
     result = pipeline.run(sequence, max_scans=max_scans, odometry=odometry)
     metrics = write_outputs(out, result, result.config, sequence, write_map=write_map, progress=map_progress)
     return result, metrics

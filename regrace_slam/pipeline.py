@@ -13,7 +13,7 @@ import shutil
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from regrace_slam.errors import InputError
 from regrace_slam.frontend import BACKGROUND_NICE, Frontend, InlineFrontend
 from regrace_slam.geometry import snap_pose
 from regrace_slam.loops.closer import LoopCloser, LoopRecord
+from regrace_slam.loops.loop_map import LoopMap, map_settings, read_loop_map
 from regrace_slam.model.describe import Describer
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.model.weights import load_model
@@ -68,6 +69,10 @@ class SlamResult:
     calib: np.ndarray | None
     graph: PoseGraph
     config: Config  # as run: ``submaps.deskew`` decided for the sequence
+    loop_map: LoopMap | None = None  # this session's loop database, for later sessions
+    priors: list[LoopMap] = field(default_factory=list)  # the maps it was run against
+    session_loops: list[LoopRecord] = field(default_factory=list)  # cross-session candidates
+    placed_at: int | None = None  # the submap at which it was placed in the priors' frame
 
 
 class SlamPipeline:
@@ -85,8 +90,10 @@ class SlamPipeline:
         progress: Callable[[dict], None] | None = None,
         on_submap: Callable[[SubmapRecord, SubmapObjects, SubmapDescriptor | None], None] | None = None,
         processes: bool = True,
+        priors: list[str | Path] | None = None,
     ):
         self.cfg = config if config is not None else Config()
+        self.priors = [Path(p) for p in priors or []]  # run folders to relocalize in (multi-session)
         # The front-end in processes of its own (``Frontend``), or in the loop thread (``InlineFrontend``:
         # the same result, one core, nothing forked).
         self.frontend = Frontend if processes else InlineFrontend
@@ -114,7 +121,9 @@ class SlamPipeline:
         odo_cache, submap_cache = self._caches(cfg, sequence, n, labelled, odometry)
         cached = self._known_poses(odo_cache, odometry, n)
         gt = sequence.gt_poses[:n] if sequence.gt_poses is not None else None
-        closer = LoopCloser(self.cfg.loops, self.cfg.registration, self.cfg.backend)
+        settings = map_settings(cfg, labelled, self.model.metadata)
+        priors = [read_loop_map(p, settings) for p in self.priors]
+        closer = LoopCloser(self.cfg.loops, self.cfg.registration, self.cfg.backend, priors)
         submaps: list[SubmapRecord] = []
         cache_spec = (odo_cache.path.parent, odo_cache.fingerprint) if odo_cache is not None else None
         with self.frontend(cfg, sequence, n, cached, cache_spec, stop) as frontend:
@@ -134,12 +143,15 @@ class SlamPipeline:
             front = frontend.result
         for key, seconds in {**front.seconds, **closer.seconds.total}.items():
             timer.add(key, seconds)
+        if closer.sessions is not None:
+            closer.sessions.finish()
         slam, submap_slam = self._write_back(front.poses, submaps, closer, timer)
         return SlamResult(
             str(sequence.name), front.times, front.poses, slam,
             submaps, submap_slam, closer.loops, [(lp.query, lp.candidate) for lp in closer.removed],
             _timing_ms(timer.total, n, len(submaps), len(closer.loops)), time.perf_counter() - start_wall,
-            gt, sequence.calib, closer.graph, cfg,
+            gt, sequence.calib, closer.graph, cfg, closer.loop_map(str(sequence.name), settings), priors,
+            closer.session_loops, closer.sessions.placed_at if closer.sessions is not None else None,
         )  # fmt: skip
 
     # -- steps of a run -------------------------------------------------------------------------------

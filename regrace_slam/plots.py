@@ -28,28 +28,38 @@ def save_figure(fig, path: str | Path, dpi: float | str = 130, tight: bool = Tru
 
 def plot_trajectories(
     path: str | Path,
-    odometry: np.ndarray,
+    odometry: np.ndarray | None,
     slam: np.ndarray,
     ground_truth: np.ndarray | None = None,
     loops: list[tuple[np.ndarray, np.ndarray, bool]] | None = None,
     title: str = "",
+    priors: list[tuple[str, np.ndarray]] | None = None,
+    session_loops: list[tuple[np.ndarray, np.ndarray, bool]] | None = None,
 ) -> None:
     """Top-down XY view. ``loops``: (position a, position b, is_true) of each accepted loop, drawn on
-    the SLAM trajectory (green when true or unknown, red when false)."""
+    the SLAM trajectory (green when true or unknown, red when false). ``priors``: (name, submap
+    positions (M, 3)) of the prior maps of a multi-session run and ``session_loops`` its accepted
+    cross-session loops, drawn the same way; ``odometry`` None leaves it out (it is in the
+    session's own frame once the session is placed in a prior's)."""
     fig, ax = plt.subplots(figsize=(8, 8))
+    for k, (name, xyz) in enumerate(priors or []):
+        ax.plot(xyz[:, 0], xyz[:, 1], ".", ms=3, color=f"C{4 + k}", label=f"prior map {name} (submaps)")
     if ground_truth is not None:
         ax.plot(ground_truth[:, 0, 3], ground_truth[:, 1, 3], color="0.2", lw=1.5, label="ground truth")
-    ax.plot(odometry[:, 0, 3], odometry[:, 1, 3], color="tab:orange", lw=1.2, label="odometry (KISS-ICP)")
+    if odometry is not None:
+        ax.plot(odometry[:, 0, 3], odometry[:, 1, 3], color="tab:orange", lw=1.2, label="odometry (KISS-ICP)")
     ax.plot(slam[:, 0, 3], slam[:, 1, 3], color="tab:blue", lw=1.2, label="SLAM (REGRACE loops)")
-    for k, (a, b, ok) in enumerate(loops or []):
-        ax.plot(
-            [a[0], b[0]],
-            [a[1], b[1]],
-            color="tab:green" if ok else "tab:red",
-            lw=0.8,
-            alpha=0.8,
-            label=("loop closure" if k == 0 else None),
-        )
+    for edges, label, style in ((loops, "loop closure", "-"), (session_loops, "cross-session loop", ":")):
+        for k, (a, b, ok) in enumerate(edges or []):
+            ax.plot(
+                [a[0], b[0]],
+                [a[1], b[1]],
+                style,
+                color="tab:green" if ok else "tab:red",
+                lw=0.8 if style == "-" else 1.4,
+                alpha=0.8,
+                label=(label if k == 0 else None),
+            )
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")

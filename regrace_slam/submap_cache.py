@@ -9,24 +9,15 @@ from pathlib import Path
 from regrace_slam.config import Config
 from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.io.store import fingerprint, load_arrays, save_arrays
+from regrace_slam.loops.loop_map import map_settings
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.cache import object_arrays, objects_from_arrays
 from regrace_slam.objects.types import SubmapObjects
 
 
 def submap_fingerprint(cfg: Config, odometry_fingerprint: str, labelled: bool, model_metadata: dict) -> str:
-    """Everything a submap's objects and descriptor depend on."""
-    return fingerprint(
-        {
-            "odometry": odometry_fingerprint,
-            "submaps": cfg.submaps.model_dump(mode="json"),
-            "objects": cfg.objects.model_dump(mode="json"),
-            "model": cfg.model.model_dump(mode="json"),
-            "object_features": cfg.loops.object_features,
-            "weights": model_metadata,
-            "labelled": labelled,
-        }
-    )
+    """Everything a submap's objects and descriptor depend on: the odometry and ``map_settings``."""
+    return fingerprint({"odometry": odometry_fingerprint, **map_settings(cfg, labelled, model_metadata)})
 
 
 class SubmapCache:

@@ -95,6 +95,7 @@ def test_run_writes_every_output(run_dir):
         "errors.png",
         "config.yaml",
         "metrics.json",
+        "loop_map.npz",
     ):
         assert (run_dir / name).is_file() and (run_dir / name).stat().st_size > 0, name
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -381,3 +382,40 @@ def test_helpers_exit_when_the_main_process_is_killed(tiny, weights, tmp_path):
     for h in left:
         os.kill(h, signal.SIGKILL)
     assert not left, f"helpers {left} outlived the main process"
+
+
+def test_a_second_drive_relocalizes_in_the_first_run_as_a_prior(run_dir, tiny, weights, tmp_path):
+    """The same streets driven again (the first 150 scans), with the first run as a prior: placed in
+    its frame by true cross-session loops, every candidate in sessions.csv, and its ATE in that
+    frame without alignment no larger than the first run's own in it (the prior's frame carries
+    the prior's drift, which a second drive inherits)."""
+    from regrace_slam.evaluation.trajectory import ate_rmse
+    from regrace_slam.io.kitti import KittiSequence
+    from regrace_slam.io.trajectory import read_kitti_poses
+
+    out = tmp_path / "second"
+    res = _cli("run", str(tiny), "--out", str(out), "--weights", str(weights), "-n", "150", "--no-map",
+               "--prior", str(run_dir), timeout=900)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    sessions = json.loads((out / "metrics.json").read_text())["sessions"]
+    first = ate_rmse(read_kitti_poses(run_dir / "poses_slam.txt"), KittiSequence(tiny).gt_poses, align=False)
+    assert sessions["priors"] == [run_dir.name]
+    assert sessions["placed"] is not None and sessions["placed"]["submap"] <= 2
+    assert sessions["loops"]["accepted"] >= 2 and sessions["loops"]["false"] == 0
+    assert sessions["ate_in_prior_frame_m"] <= 1.5 * first
+    rows = (out / "sessions.csv").read_text().splitlines()
+    assert rows[0].startswith("query,prior,candidate,") and len(rows) - 1 == sessions["loops"]["candidates"]
+    assert "relocalized at scan" in res.stdout
+
+
+def test_a_prior_made_with_other_settings_is_one_error_line(run_dir, tiny, weights, tmp_path):
+    cfg = tmp_path / "other.yaml"
+    cfg.write_text("objects:\n  min_voxels: 777\n")
+    out = tmp_path / "other"
+    res = _cli("run", str(tiny), "--out", str(out), "--weights", str(weights), "-n", "20", "--config",
+               str(cfg), "--prior", str(run_dir), timeout=300)  # fmt: skip
+    assert res.returncode != 0
+    assert "made with other settings (objects)" in res.stderr and "Traceback" not in res.stderr
+    assert not (out / "metrics.json").exists()
+    res = _cli("run", str(tiny), "--out", str(out), "--prior", str(tmp_path), timeout=300)
+    assert res.returncode != 0 and "loop_map.npz: not found" in res.stderr and "Traceback" not in res.stderr

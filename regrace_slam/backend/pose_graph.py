@@ -189,6 +189,44 @@ class PoseGraph:
         self._unverified.add(handle)
         return loop
 
+    def add_pose_prior(self, submap_id: int, T_world_submap: np.ndarray, information: np.ndarray) -> None:
+        """A fixed (never removed, known inlier) unary factor on a submap's pose: a verified loop to
+        a map whose poses are held fixed, such as a prior session's (``loops.sessions``), after the
+        first (``place``)."""
+        submap_id = int(submap_id)
+        if submap_id not in self._odom:
+            raise ValueError(f"pose prior on submap {submap_id}, which is not in the pose graph")
+        noise = gaussian_from_information(np.asarray(information, dtype=np.float64))
+        factor = gtsam.PriorFactorPose3(submap_id, _pose3(T_world_submap), noise)
+        self._pending_factors.add(factor)
+        self._pending_slots.append(("fixed", len(self._fixed)))
+        self._fixed.append(factor)
+
+    def place(self, submap_id: int, T_frame_submap: np.ndarray, information: np.ndarray) -> np.ndarray:
+        """Express the whole graph in another frame, the one where submap ``submap_id`` is at
+        ``T_frame_submap`` (a verified loop to a fixed map): every pose X becomes T @ X, and that
+        loop, as a unary factor with its ``information``, replaces the first submap's prior as the
+        graph's anchor. iSAM2 restarts from the moved estimate. Returns T."""
+        if int(submap_id) not in self._odom:
+            raise ValueError(f"submap {submap_id} is not in the pose graph")
+        if self._pending_slots or self._pending_removals:
+            self._update(verify=False)
+        target = _pose3(T_frame_submap)
+        T = target.compose(self._estimate.atPose3(int(submap_id)).inverse())
+        moved = gtsam.Values()
+        for key in self._estimate.keys():
+            moved.insert(key, T.compose(self._estimate.atPose3(key)))
+        noise = gaussian_from_information(np.asarray(information, dtype=np.float64))
+        self._fixed[0] = gtsam.PriorFactorPose3(int(submap_id), target, noise)
+        self._rebuild(moved)
+        return T.matrix()
+
+    def odometry_of(self, submap_ids) -> tuple[np.ndarray, np.ndarray]:
+        """(odometry poses (K, 4, 4), path distances from the first node (K,)) of these submaps."""
+        ids = [int(i) for i in submap_ids]
+        poses = np.stack([self._odom[i] for i in ids]) if ids else np.zeros((0, 4, 4))
+        return poses, np.array([self._path[i] for i in ids], dtype=np.float64)
+
     def _loop_factor(self, loop: LoopClosure, robust: bool) -> gtsam.BetweenFactorPose3:
         noise = gaussian_from_information(loop.information)
         if robust:
@@ -514,7 +552,8 @@ class PoseGraph:
 
         graph = gtsam.NonlinearFactorGraph()
         for factor in self._fixed[1:]:
-            graph.add(factor)
+            if isinstance(factor, gtsam.BetweenFactorPose3):  # g2o has no unary edges
+                graph.add(factor)
         for loop in self._loops.values():
             graph.add(self._loop_factor(loop, robust=False))
         write_g2o(path, graph, self._estimate)

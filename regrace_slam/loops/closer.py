@@ -8,51 +8,22 @@ odometry, from cached objects) and anything else that has submaps with objects a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from regrace_slam.backend import LoopClosure, PoseGraph
 from regrace_slam.config import BackendConfig, LoopConfig, RegistrationConfig
-from regrace_slam.evaluation.trajectory import pose_errors
 from regrace_slam.loops.detector import LoopDetection, LoopDetector
+from regrace_slam.loops.loop_map import LoopMap
+from regrace_slam.loops.record import LoopRecord, loop_error, registered_record
+from regrace_slam.loops.sessions import SessionLinker
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.registration import register_objects
 from regrace_slam.runtime import StageSeconds
 
-TRUE_LOOP_M = 2.0
-TRUE_LOOP_DEG = 5.0
-
-
-def loop_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(RTE m, RRE deg) of an estimated relative pose against the true one."""
-    rte, rre = pose_errors(estimate, truth)
-    return float(rte), float(np.degrees(rre))
-
-
-@dataclass
-class LoopRecord:
-    """One loop candidate that passed detection: what registration made of it and what became of it."""
-
-    query: int
-    candidate: int
-    score: float
-    accepted: bool
-    reason: str
-    fitness: float = 0.0
-    rmse_m: float = float("nan")
-    transform: np.ndarray = field(default_factory=lambda: np.eye(4))  # T_query_candidate
-    rte_m: float | None = None  # against ground truth, when known
-    rre_deg: float | None = None
-    handle: LoopClosure | None = None
-
-    @property
-    def is_true(self) -> bool | None:
-        if self.rte_m is None:
-            return None
-        return self.rte_m <= TRUE_LOOP_M and self.rre_deg <= TRUE_LOOP_DEG
-
+__all__ = ["LoopCloser", "LoopEvents", "LoopRecord"]
 
 @dataclass
 class LoopEvents:
@@ -79,10 +50,16 @@ class LoopCloser:
         loops: LoopConfig | None = None,
         registration: RegistrationConfig | None = None,
         backend: BackendConfig | None = None,
+        priors: list[LoopMap] | None = None,
     ):
         self.registration_cfg = registration or RegistrationConfig()
         self.graph = PoseGraph(backend or BackendConfig())
         self.detector = LoopDetector(loops or LoopConfig())
+        # Earlier sessions' maps to relocalize in (``loops.sessions``); None without priors.
+        self.sessions = None
+        if priors:
+            self.sessions = SessionLinker(priors, self.detector.cfg, self.registration_cfg, self.graph.cfg)
+        self._descriptors: dict[int, tuple[float, SubmapDescriptor]] = {}
         self.loops: list[LoopRecord] = []
         self.seconds = StageSeconds()  # rerank, registration, backend
         self._objects: dict[int, SubmapObjects] = {}
@@ -109,10 +86,14 @@ class LoopCloser:
                 detection = self.detector.detect(descriptor, objects, timestamp)
             if detection.is_revisit:
                 record = self._register(submap_id, objects, detection)
+            if self.sessions is not None:
+                with self.seconds.timed("sessions"):
+                    self.sessions.step(self.graph, submap_id, objects, descriptor, true_pose)
         removed = self.update()
         if descriptor is not None:
             self.detector.add(descriptor, objects, timestamp)
             self._objects[submap_id] = objects
+            self._descriptors[submap_id] = (float(timestamp), descriptor)
         return LoopEvents(submap_id, detection, record, removed)
 
     def update(self) -> list[LoopRecord]:
@@ -130,19 +111,7 @@ class LoopCloser:
                 detection.transform,
                 self.registration_cfg,
             )
-        reason = (
-            "accepted" if reg.accepted else f"poor fit (fitness {reg.fitness:.2f}, rmse {reg.rmse:.2f} m)"
-        )
-        record = LoopRecord(
-            query=query,
-            candidate=cand,
-            score=float(detection.score),
-            accepted=bool(reg.accepted),
-            reason=reason,
-            fitness=float(reg.fitness),
-            rmse_m=float(reg.rmse),
-            transform=reg.T_query_candidate,
-        )
+        record = registered_record(query, detection, reg, None)
         self._score(record)
         if reg.accepted:
             self._add_to_graph(record, reg.information)
@@ -180,3 +149,32 @@ class LoopCloser:
     def removed(self) -> list[LoopRecord]:
         """The loops that registration accepted and the back-end's verification has taken out."""
         return [lp for lp in self.loops if lp.handle is not None and not lp.handle.live]
+
+    def loop_map(self, name: str, settings: dict) -> LoopMap:
+        """This session's loop database (every submap with a descriptor, at its optimised pose), for
+        later sessions to relocalize in; in the priors' frame once placed there."""
+        estimate = self.graph.estimate()
+        ids = [i for i in self._descriptors if i in estimate]
+        known = all(i in self._true_poses for i in ids)
+        loop_map = LoopMap(
+            name=name,
+            frame="",
+            settings=settings,
+            submap_ids=np.array(ids, dtype=np.int64),
+            timestamps=np.array([self._descriptors[i][0] for i in ids], dtype=np.float64),
+            poses=np.stack([estimate[i] for i in ids]) if ids else np.zeros((0, 4, 4)),
+            true_poses=np.stack([self._true_poses[i] for i in ids]) if ids and known else None,
+            descriptors=np.stack([self._descriptors[i][1].global_descriptor for i in ids])
+            if ids
+            else np.zeros((0, 0), np.float32),
+            objects=[self._objects[i] for i in ids],
+            features=[np.asarray(self._descriptors[i][1].object_features) for i in ids],
+        )
+        placed = self.sessions is not None and self.sessions.placed_at is not None
+        loop_map.frame = self.sessions.frame if placed else loop_map.map_id
+        return loop_map
+
+    @property
+    def session_loops(self) -> list[LoopRecord]:
+        """Every cross-session candidate registered, in order (empty without priors)."""
+        return list(self.sessions.records) if self.sessions is not None else []

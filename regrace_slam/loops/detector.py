@@ -90,9 +90,13 @@ class _Entry:
 class LoopDetector:
     """Holds the past submaps (descriptor, object centres and features) and finds revisits."""
 
-    def __init__(self, cfg: LoopConfig | None = None, index: VectorIndex | None = None):
+    def __init__(
+        self, cfg: LoopConfig | None = None, index: VectorIndex | None = None, time_exclusion: bool = True
+    ):
+        """``time_exclusion`` False: every stored submap is a candidate (another session's map)."""
         self.cfg = cfg if cfg is not None else LoopConfig()
-        self.database = DescriptorDatabase(self.cfg.time_exclusion_s, self.cfg.top_k, index)
+        exclusion = self.cfg.time_exclusion_s if time_exclusion else -np.inf
+        self.database = DescriptorDatabase(exclusion, self.cfg.top_k, index)
         self._entries: dict[int, _Entry] = {}
 
     def __len__(self) -> int:

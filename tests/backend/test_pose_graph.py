@@ -226,3 +226,36 @@ def test_every_configured_kernel_wraps_the_loops(kernel):
     plain = graph.factor_graph(robust=False).at(40 + 3)
     ratio = factor.error(graph.values()) / plain.error(graph.values())
     assert ratio == pytest.approx(1.0) if kernel == "none" else ratio < 0.5
+
+
+def test_a_graph_placed_in_another_frame_is_held_there_by_its_pose_priors(tmp_path):
+    """``place`` moves every node rigidly and anchors the graph by the placing loop instead of the
+    first prior; later pose priors (cross-session loops) pull the drifted chain into the frame, and
+    g2o export leaves those unary factors out."""
+    truth = _square_drive(n_per_side=5)
+    odom = _drifted(truth, yaw_per_step=0.004)
+    graph = PoseGraph()
+    for i in range(10):
+        graph.add_submap(i, odom[i])
+    graph.update()
+    before = graph.estimate()
+    T = _pose([0, 0, 2.0], [500.0, -200.0, 3.0])
+    info = np.diag([1e5] * 3 + [1e4] * 3)  # 3 mrad, 1 cm: a registration's
+    moved = graph.place(9, T @ truth[9], info)
+    assert moved == pytest.approx(T @ truth[9] @ np.linalg.inv(before[9]), abs=1e-9)
+    after = graph.estimate()
+    for i in range(10):
+        assert after[i] == pytest.approx(moved @ before[i], abs=1e-6)
+    # Two priors in the frame T, from the true poses: the drifted chain bends towards them.
+    for i in range(10, 20):
+        graph.add_submap(i, odom[i])
+    graph.add_pose_prior(12, T @ truth[12], info)
+    graph.add_pose_prior(19, T @ truth[19], info)
+    graph.update()
+    est = graph.estimate()
+    for i in (12, 19):
+        assert np.linalg.norm(est[i][:3, 3] - (T @ truth[i])[:3, 3]) < 0.05
+    graph.to_g2o(tmp_path / "g.g2o")
+    assert read_g2o(tmp_path / "g.g2o").num_poses == 20
+    with pytest.raises(ValueError, match="not in the pose graph"):
+        graph.add_pose_prior(99, np.eye(4), info)

@@ -1,0 +1,102 @@
+"""Multi-session loop closing on generated object worlds: a second drive, started in a part of the
+town the first never saw, is placed in the first drive's map by its cross-session loops, and a map
+of another town never moves it."""
+
+import numpy as np
+import pytest
+
+from regrace_slam.config import LoopConfig
+from regrace_slam.errors import InputError
+from regrace_slam.loops.closer import LoopCloser
+from regrace_slam.loops.loop_map import LOOP_MAP, read_loop_map
+from tests.loops.object_world import make_world, observe, pose
+
+# Few objects per submap in these worlds: a revisit threshold sized for them (see test_detector).
+LOOPS = LoopConfig(top_k=10, threshold=10.0)
+
+
+def drive(world, truth: list[np.ndarray], rng, first_id: int = 0, priors=None, drift_deg: float = 0.0):
+    """A session over ``truth`` (T_world_submap): odometry starts at the identity and bends by
+    ``drift_deg`` per submap; ground truth is given in the first session's frame (``FRAME``)."""
+    closer = LoopCloser(LoopConfig(**LOOPS.model_dump()), priors=priors)
+    odom = np.eye(4)
+    for k, true_pose in enumerate(truth):
+        if k:
+            step = np.linalg.inv(truth[k - 1]) @ true_pose
+            odom = odom @ pose(np.radians(drift_deg), 0, 0) @ step
+        objects, descriptor = observe(world, true_pose, rng, first_id + k)
+        closer.step(first_id + k, odom, float(k), objects, descriptor, FRAME_INV @ true_pose)
+    if closer.sessions is not None:
+        closer.sessions.finish()
+    return closer
+
+
+FRAME = pose(0.0, 20.0, 40.0)  # the first session's first submap: its map's frame
+FRAME_INV = np.linalg.inv(FRAME)
+FIRST = [pose(0.0, 20.0 + 8 * i, 40.0) for i in range(21)]  # eastwards along y = 40
+# From the north, down x = 100 (unmapped), then westwards along y = 40, against the first drive.
+SECOND = [pose(-np.pi / 2, 100.0, 200.0 - 8 * i) for i in range(17)] + [
+    pose(np.pi, 100.0 - 8 * i, 40.0) for i in range(1, 10)
+]
+
+
+@pytest.fixture(scope="module")
+def first_map(tmp_path_factory):
+    rng = np.random.default_rng(5)
+    world = make_world(rng, n_objects=220, extent_m=220.0)
+    closer = drive(world, FIRST, rng)
+    folder = tmp_path_factory.mktemp("first")
+    closer.loop_map(folder.name, {"model": "test"}).save(folder / LOOP_MAP)
+    return world, folder
+
+
+def test_a_second_drive_is_placed_in_the_first_map_and_keeps_its_loops_true(first_map):
+    world, folder = first_map
+    prior = read_loop_map(folder, {"model": "test"})
+    assert len(prior) == len(FIRST) and prior.true_poses is not None
+    second = drive(world, SECOND, np.random.default_rng(6), first_id=100, priors=[prior], drift_deg=0.3)
+    linker = second.sessions
+    assert linker.placed_at is not None
+    accepted = [lp for lp in second.session_loops if lp.accepted]
+    assert len(accepted) >= LOOPS.session_agreeing
+    assert all(lp.is_true for lp in accepted), [(lp.query, lp.candidate, lp.rte_m) for lp in accepted]
+    # Placed while driving along the first drive's street (entered at submap 117, 24 m from x=100).
+    assert linker.placed_at <= 100 + 17 + 2
+    estimate = second.graph.estimate()
+    placed = [k for k in range(100, 100 + len(SECOND)) if k >= linker.placed_at]
+    errors = [np.linalg.norm(estimate[k][:3, 3] - (FRAME_INV @ SECOND[k - 100])[:3, 3]) for k in placed]
+    assert max(errors) < 1.0, errors  # in the first map's frame, without any alignment
+    second_map = second.loop_map("second", {"model": "test"})
+    assert second_map.frame == prior.frame  # a third session may use both as priors
+
+
+def test_a_map_of_another_town_never_moves_the_session(first_map):
+    _, folder = first_map
+    prior = read_loop_map(folder)
+    other = make_world(np.random.default_rng(99), n_objects=220, extent_m=220.0)
+    second = drive(other, SECOND, np.random.default_rng(7), first_id=100, priors=[prior])
+    assert second.sessions.placed_at is None
+    assert not any(lp.accepted for lp in second.session_loops)
+    assert second.graph.estimate()[100] == pytest.approx(np.eye(4))  # still in its own frame
+
+
+def test_a_map_from_other_settings_or_another_format_is_refused(first_map, tmp_path):
+    _, folder = first_map
+    with pytest.raises(InputError, match=r"other settings \(model\)"):
+        read_loop_map(folder, {"model": "another"})
+    data = dict(np.load(folder / LOOP_MAP))
+    data["map_format_version"] = np.int64(99)
+    np.savez(tmp_path / LOOP_MAP, **data)
+    with pytest.raises(InputError, match="map format version 99, this version reads 1"):
+        read_loop_map(tmp_path)
+    with pytest.raises(InputError, match="not a run folder"):
+        read_loop_map(tmp_path / "nothing")
+
+
+def test_priors_in_different_frames_are_refused(first_map, tmp_path):
+    _, folder = first_map
+    prior = read_loop_map(folder)
+    moved = read_loop_map(folder)
+    moved.frame = "elsewhere"
+    with pytest.raises(InputError, match="different frames"):
+        LoopCloser(LOOPS, priors=[prior, moved])
