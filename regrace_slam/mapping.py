@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from regrace_slam.geometry import deskew_points, transform_points
-from regrace_slam.io.pointcloud import write_ply
+from regrace_slam.io.pointcloud import read_ply, write_ply
 from regrace_slam.semantics import colours
 
 
@@ -90,3 +90,17 @@ def write_map(
     points, labels = fuse_map(sequence, poses, voxel_m, progress=progress, deskew=deskew)
     write_ply(path, points, map_colours(points, labels))
     return int(points.shape[0])
+
+
+def merge_maps(path: str | Path, maps: list[str | Path], voxel_m: float = 0.25) -> int:
+    """One coloured PLY of several maps in one frame (sessions placed in a prior's), one point per
+    ``voxel_m`` cell, the first map's point where they overlap; written atomically. Returns the
+    number of points."""
+    clouds = [read_ply(m) for m in maps]
+    points = np.concatenate([np.asarray(p, dtype=np.float32) for p, _ in clouds])
+    rgb = np.concatenate(
+        [np.asarray(c, dtype=np.float64) if c is not None else np.full((len(p), 3), 0.5) for p, c in clouds]
+    )
+    first = _first_per_voxel(_pack(points, voxel_m))
+    write_ply(path, points[first], rgb[first])
+    return int(first.size)

@@ -204,7 +204,7 @@ RUN_OUTPUTS = (
     *(f"{stem}{suffix}" for stem in ("poses_odometry", "poses_slam")
       for suffix in (".txt", ".tum", "_camera.txt", "_camera.tum")),
     "loops.csv", "sessions.csv", "graph.g2o", "config.yaml", "trajectory.png", "errors.png", "map.ply",
-    "metrics.json", LOOP_MAP, RUN_INFO,
+    "map_sessions.ply", "metrics.json", LOOP_MAP, RUN_INFO,
 )
 
 
@@ -260,6 +260,8 @@ def write_outputs(
 
         deskew = resolve_deskew(cfg, getattr(sequence, "motion_compensated", None)).submaps.deskew
         fuse_and_write(out / "map.ply", sequence, result.slam, progress=progress, deskew=deskew)
+        if result.placed_at is not None:
+            write_merged_map(out, result)
     metrics = run_metrics(result)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     if sequence is not None:  # what ``regrace-slam map`` needs to fuse the scans again
@@ -269,6 +271,21 @@ def write_outputs(
             info["dataloader"] = sequence.loader_options
         atomic_write_text(out / RUN_INFO, json.dumps(info, indent=2) + "\n")
     return metrics
+
+
+def write_merged_map(out: Path, result: SlamResult) -> None:
+    """``map_sessions.ply``: this run's map and its priors' (all in the priors' frame once placed)."""
+    from regrace_slam.mapping import merge_maps
+
+    maps = [out / "map.ply"]
+    for prior in result.priors:
+        path = prior.folder / "map.ply" if prior.folder is not None else None
+        if path is not None and path.is_file():
+            maps.append(path)
+        else:
+            problem = f"{prior.name}: no map.ply, map_sessions.ply leaves it out"
+            warnings.warn(problem, InputWarning, stacklevel=2)
+    merge_maps(out / "map_sessions.ply", maps)
 
 
 def run_to_folder(

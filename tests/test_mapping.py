@@ -7,7 +7,8 @@ from scipy.spatial import cKDTree
 
 from regrace_slam.geometry import sweep_offsets
 from regrace_slam.io.kitti import Frame
-from regrace_slam.mapping import fuse_map
+from regrace_slam.io.pointcloud import read_ply, write_ply
+from regrace_slam.mapping import fuse_map, merge_maps
 
 SWEEP_M = 1.5  # distance the sensor moves along x during one sweep (15 m/s at 10 Hz)
 
@@ -46,3 +47,17 @@ def test_map_of_raw_sweeps_is_sharp_only_when_deskewed():
         errors[deskew] = truth.query(points[points[:, 2] < 50])[0]
     assert np.percentile(errors[False], 95) > 0.3  # smeared by up to half a sweep's travel
     assert np.percentile(errors[True], 95) < 0.01
+
+
+def test_merged_sessions_keep_one_point_per_cell_and_the_first_maps_where_they_overlap(tmp_path):
+    """map_sessions.ply: two sessions' maps in one frame, overlapping on half of their cells."""
+    grid = np.stack(np.meshgrid(np.arange(10), np.arange(10), [0], indexing="ij"), -1).reshape(-1, 3)
+    first = grid * 0.5 + 0.1
+    second = first + np.array([2.5, 0.0, 0.0])  # five of ten columns overlap
+    write_ply(tmp_path / "a.ply", first, np.tile([1.0, 0.0, 0.0], (len(first), 1)))
+    write_ply(tmp_path / "b.ply", second + 0.05, np.tile([0.0, 0.0, 1.0], (len(second), 1)))
+    count = merge_maps(tmp_path / "m.ply", [tmp_path / "a.ply", tmp_path / "b.ply"], voxel_m=0.5)
+    points, rgb = read_ply(tmp_path / "m.ply")
+    assert count == len(points) == 150
+    overlap = points[:, 0] < 5.0
+    assert np.allclose(rgb[overlap], [1.0, 0.0, 0.0]) and np.allclose(rgb[~overlap], [0.0, 0.0, 1.0])

@@ -57,6 +57,7 @@ class LoopMap:
     descriptors: np.ndarray  # (M, D) float32
     objects: list[SubmapObjects]
     features: list[np.ndarray]  # (M_i, F) float32 per submap
+    folder: Path | None = None  # the run folder it was read from
 
     def __len__(self) -> int:
         return int(self.submap_ids.size)
@@ -169,4 +170,5 @@ def _from_arrays(path: Path, run_dir: Path, settings: dict, data: dict[str, np.n
         descriptors=data["descriptors"].astype(np.float32),
         objects=objects,
         features=np.split(data["features"].astype(np.float32), split),
+        folder=run_dir,
     )
