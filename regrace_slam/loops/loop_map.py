@@ -151,7 +151,11 @@ def _from_arrays(path: Path, run_dir: Path, settings: dict, data: dict[str, np.n
     if not (np.all(np.isfinite(data["poses"])) and np.all(np.isfinite(data["descriptors"]))):
         raise InputError(path, "damaged map file: poses or descriptors are not finite")
     split = np.cumsum(counts)[:-1]
-    pieces = {k: np.split(data[k], split) for k in ("centres", "labels", "points", "normals", "voxel_counts")}
+
+    def per_submap(array: np.ndarray) -> list[np.ndarray]:
+        return np.split(array, split) if m else []
+
+    pieces = {k: per_submap(data[k]) for k in ("centres", "labels", "points", "normals", "voxel_counts")}
     objects = [
         SubmapObjects(int(i), c, p, nrm, lab, vc)
         for i, c, p, nrm, lab, vc in zip(
@@ -169,6 +173,6 @@ def _from_arrays(path: Path, run_dir: Path, settings: dict, data: dict[str, np.n
         true_poses=data.get("true_poses"),
         descriptors=data["descriptors"].astype(np.float32),
         objects=objects,
-        features=np.split(data["features"].astype(np.float32), split),
+        features=per_submap(data["features"].astype(np.float32)),
         folder=run_dir,
     )

@@ -100,3 +100,13 @@ def test_priors_in_different_frames_are_refused(first_map, tmp_path):
     moved.frame = "elsewhere"
     with pytest.raises(InputError, match="different frames"):
         LoopCloser(LOOPS, priors=[prior, moved])
+
+
+def test_a_map_without_submaps_reads_back_empty_and_places_nothing(tmp_path):
+    """A run too short for a submap with objects still leaves a map a later run can name."""
+    LoopCloser(LOOPS).loop_map("empty", {}).save(tmp_path / LOOP_MAP)
+    prior = read_loop_map(tmp_path, {})
+    assert len(prior) == 0 and prior.objects == [] and prior.features == []
+    rng = np.random.default_rng(1)
+    second = drive(make_world(rng), SECOND[:3], rng, priors=[prior])
+    assert second.sessions.placed_at is None and second.session_loops == []
