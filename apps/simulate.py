@@ -42,7 +42,16 @@ def register(app: typer.Typer) -> None:
         sequence: str = typer.Option(
             None, "--sequence", help="sequence name XX (default: simulation.sequence)"
         ),
-        scans: int = typer.Option(None, "--scans", min=1, help="stop after this many scans"),
+        scans: int = typer.Option(None, "--scans", min=1, help="stop after this many scans (each session)"),
+        sessions: int = typer.Option(
+            1,
+            "--sessions",
+            min=1,
+            help="drives through the same city (multi-session SLAM; with --route): sequence XX, then "
+            "XX_s2, XX_s3, ..., each later one starting in streets the first never saw and then "
+            "driving some of its streets, partly the other way, past other parked cars; every "
+            "poses.txt in the frame of XX's first pose",
+        ),
         config: Path = typer.Option(None, "--config", help="YAML configuration over the defaults"),
         dataset: Path = typer.Option(
             None, "--dataset", help="a KITTI dataset of replicas: DIR/sequences/XX and DIR/poses/XX.txt"
@@ -63,8 +72,11 @@ def register(app: typer.Typer) -> None:
         """Generate a sequence with labels and ground truth in the KITTI / SemanticKITTI layout; with
         --dataset, one replica per real trajectory, one Ray task each.
 
-        Example: regrace-slam simulate --out sim --route town --seed 3"""
+        Example: regrace-slam simulate --out sim --route town --seed 3 (--sessions 2: sequences 00, 00_s2)"""
         trajectory = list(trajectory or [])
+        if sessions > 1 and (dataset is not None or trajectory):
+            what = dataset if dataset is not None else trajectory[0]
+            raise InputError(what, "--sessions > 1 drives a --route preset; a replica has one drive")
         if dataset is not None:
             if out is not None or route is not None or sequence is not None or calib is not None:
                 wrong = "--out, --route, --sequence or --calib"
@@ -83,7 +95,10 @@ def register(app: typer.Typer) -> None:
             raise InputError(trajectory, "give either --route or --trajectory, not both")
         overrides = {"simulation.seed": seed, "simulation.sequence": sequence}
         cfg = with_overrides(load_config(config), overrides).simulation
-        _simulate_sequence(out, cfg, route, trajectory, calib, scans)
+        if sessions > 1:
+            _simulate_sessions(out, cfg, route, sessions, scans)
+        else:
+            _simulate_sequence(out, cfg, route, trajectory, calib, scans)
 
 
 def _simulate_sequence(
@@ -124,6 +139,49 @@ def _simulate_sequence(
         f"{elapsed:.0f} s ({elapsed / result.n_scans:.3f} s per scan)",
         highlight=False,
     )
+
+
+def _simulate_sessions(out: Path, cfg: SimulationConfig, route: str | None, sessions: int, scans: int | None
+                       ) -> None:  # fmt: skip
+    """Several drives through one city into OUT/sequences/XX, XX_s2, ...: a progress row per drive and
+    a line each on what it covers."""
+    from regrace_slam.simulation.generate import session_names, simulate_sessions
+
+    output_folder(out)
+    console = Console(stderr=True)
+    start = time.perf_counter()
+    with progress_bar(console, "status") as bar:
+        rows = [bar.add_task(name, total=None, status="", start=False)
+                for name in session_names(cfg.sequence, sessions)]  # fmt: skip
+        bar.update(rows[0], status="building the city")
+
+        def tick(k: int, done: int, total: int) -> None:
+            bar.start_task(rows[k - 1])  # a session's clock starts with its first scan
+            bar.update(rows[k - 1], completed=done, total=total, status="")
+
+        results = simulate_sessions(out, cfg, route=route, sessions=sessions, max_scans=scans, progress=tick)
+    elapsed = time.perf_counter() - start
+    for result in results:
+        info = result.info
+        line = f"{result.root}: {result.n_scans} scans, {info['route_length_m']:.0f} m"
+        overlap = info["session"].get("overlap_with_first")
+        if overlap is None:
+            line += f", {info['revisits']} revisits, first pose the identity"
+        else:
+            parked = info["session"]["parked_vehicles"]
+            if overlap["driven_before_entry_m"] is None:
+                line += ", not as far as the first session's streets"
+            else:
+                line += (
+                    f", {overlap['driven_before_entry_m']:.0f} m before the first session's streets, "
+                    f"then {overlap['shared_m']:.0f} m on them "
+                    f"({overlap['shared_opposite_m']:.0f} m the other way)"
+                )
+            line += (f"; parked vehicles: {parked['kept']} kept, {parked['moved']} moved, "
+                     f"{parked['removed']} gone, {parked['added']} new")
+        console.print(line, highlight=False)
+    total = sum(r.n_scans for r in results)
+    console.print(f"{len(results)} sessions, {total} scans in {elapsed:.0f} s", highlight=False)
 
 
 # KITTI's ground-truth poses beside the repository: where --poses points by default.

@@ -185,6 +185,7 @@ def write_plots(out: Path, result: SlamResult) -> None:
         title=title,
         priors=priors,
         session_loops=session_loops,
+        rebase_truth=result.placed_at is None,
     )
     if gt is not None:
         from regrace_slam.evaluation.trajectory import path_distances

@@ -35,16 +35,22 @@ def plot_trajectories(
     title: str = "",
     priors: list[tuple[str, np.ndarray]] | None = None,
     session_loops: list[tuple[np.ndarray, np.ndarray, bool]] | None = None,
+    rebase_truth: bool = True,
 ) -> None:
     """Top-down XY view. ``loops``: (position a, position b, is_true) of each accepted loop, drawn on
     the SLAM trajectory (green when true or unknown, red when false). ``priors``: (name, submap
     positions (M, 3)) of the prior maps of a multi-session run and ``session_loops`` its accepted
     cross-session loops, drawn the same way; ``odometry`` None leaves it out (it is in the
-    session's own frame once the session is placed in a prior's)."""
+    session's own frame once the session is placed in a prior's). The ground truth is drawn from
+    its first pose, where the estimates start, unless ``rebase_truth`` is False: a session placed
+    in a prior's frame shares its ground truth's frame."""
+    from regrace_slam.evaluation.trajectory import from_first_pose
+
     fig, ax = plt.subplots(figsize=(8, 8))
     for k, (name, xyz) in enumerate(priors or []):
         ax.plot(xyz[:, 0], xyz[:, 1], ".", ms=3, color=f"C{4 + k}", label=f"prior map {name} (submaps)")
     if ground_truth is not None:
+        ground_truth = from_first_pose(ground_truth) if rebase_truth else ground_truth
         ax.plot(ground_truth[:, 0, 3], ground_truth[:, 1, 3], color="0.2", lw=1.5, label="ground truth")
     if odometry is not None:
         ax.plot(odometry[:, 0, 3], odometry[:, 1, 3], color="tab:orange", lw=1.2, label="odometry (KISS-ICP)")

@@ -173,6 +173,7 @@ def _positions_xy(poses: np.ndarray) -> list[list[float]]:
 
 
 def _slam(task: Task, cfg: Config, cpus: int) -> tuple[dict, dict]:
+    from regrace_slam.evaluation.trajectory import from_first_pose
     from regrace_slam.io.folder import open_sequence
     from regrace_slam.outputs import run_to_folder
 
@@ -181,8 +182,8 @@ def _slam(task: Task, cfg: Config, cpus: int) -> tuple[dict, dict]:
     sequence = open_sequence(task.sequence_dir, **cfg.input.reader_options())
     result, metrics = run_to_folder(sequence, task.folder, cfg, task.resume, write_map=task.options.write_map)
     trajectories = {"odometry": _positions_xy(result.odometry), "slam": _positions_xy(result.slam)}
-    if result.ground_truth is not None:
-        trajectories["ground_truth"] = _positions_xy(result.ground_truth)
+    if result.ground_truth is not None:  # drawn from where the estimates start
+        trajectories["ground_truth"] = _positions_xy(from_first_pose(result.ground_truth))
     return metrics, {"trajectories": trajectories}
 
 

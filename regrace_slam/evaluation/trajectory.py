@@ -132,6 +132,14 @@ def rpe(est: np.ndarray, gt: np.ndarray, delta: int = 1, all_pairs: bool = False
     return RelativePoseErrors(pairs, t_err, np.degrees(r_err))
 
 
+def from_first_pose(poses: np.ndarray) -> np.ndarray:
+    """``poses`` relative to their first, as an estimate starts: for drawing a ground truth beside an
+    unaligned estimate. A ground truth need not start at the identity (a later session of a
+    multi-session recording is in the first session's frame)."""
+    poses = _as_poses(poses, "poses")
+    return rigid_inverse(poses[:1]) @ poses
+
+
 def path_distances(poses: np.ndarray) -> np.ndarray:
     """Distance travelled (m) from the first pose to each pose."""
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)

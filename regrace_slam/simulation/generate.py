@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,14 +14,15 @@ from regrace_slam.config import SimulationConfig
 from regrace_slam.errors import InputError
 from regrace_slam.io.kitti import read_calib, velo_poses_from_camera
 from regrace_slam.io.trajectory import read_kitti_poses
-from regrace_slam.simulation.routes import PRESETS, grid_plan, poses_plan, time_lane_path
+from regrace_slam.simulation.routes import PRESETS, Preset, grid_plan, poses_plan, time_lane_path
 from regrace_slam.simulation.sensor import LidarModel, LidarSimulator
-from regrace_slam.simulation.trajectory import Trajectory, revisit_statistics
+from regrace_slam.simulation.trajectory import Trajectory, revisit_statistics, session_overlap
 from regrace_slam.simulation.world import Traffic, World, build_world
 from regrace_slam.simulation.writer import SequenceWriter, nominal_velo_to_cam
 
 FORMAT_VERSION = 1
 TRAFFIC_INSTANCE_BASE = 60000
+SESSION_SEED = 0xC17E  # marks the seeds of a later session's city changes (0) and drive (1)
 
 
 @dataclass
@@ -94,10 +95,7 @@ def build_scenario(
         source = {"trajectory_file": trajectory_file.name, "calib_file": calib.name if calib else None}
         per_km = 8.0
     else:
-        name = route or cfg.route
-        if name not in PRESETS:
-            raise InputError(None, f"unknown route preset {name!r} (known: {', '.join(PRESETS)})")
-        preset = PRESETS[name]
+        preset = _preset(route or cfg.route)
         tr = nominal_velo_to_cam()
         plan = grid_plan(preset, rng)
         world = build_world(plan.roads, plan.bbox, rng)
@@ -105,13 +103,24 @@ def build_scenario(
         if max_scans is not None:
             traj = traj.truncated(max_scans)
         lane = 3.8
-        source = {"preset": name}
+        source = {"preset": preset.name}
         per_km = preset.traffic_per_km
     if cfg.traffic:
         world.traffic = oncoming_traffic(traj, lane, per_km, rng)
+    return world, traj, tr, _describe(cfg, source, world, world.mesh.n_triangles, traj)
+
+
+def _preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise InputError(None, f"unknown route preset {name!r} (known: {', '.join(PRESETS)})")
+    return PRESETS[name]
+
+
+def _describe(cfg: SimulationConfig, source: dict, world: World, triangles: int, traj: Trajectory) -> dict:
+    """The content of world.json, less what only the scans tell (points per scan, label fractions)."""
     poses = traj.scan_poses()
     times = traj.scan_times - traj.scan_times[0]
-    info = {
+    return {
         "format_version": FORMAT_VERSION,
         "seed": cfg.seed,
         **source,
@@ -121,7 +130,7 @@ def build_scenario(
         **revisit_statistics(poses, times),
         "world": {
             "extent_m": [round(float(v), 1) for v in world.layout.extent],
-            "triangles": world.mesh.n_triangles,
+            "triangles": triangles,
             "objects": dict(sorted(world.counts.items())),
             "moving_vehicles": 0 if world.traffic is None else int(len(world.traffic.speed)),
         },
@@ -135,7 +144,70 @@ def build_scenario(
             "deskewed": cfg.sweep_compensation is not None,
         },
     }
-    return world, traj, tr, info
+
+
+def session_names(sequence: str, sessions: int) -> list[str]:
+    """The sequence folders of ``sessions`` drives: XX for the first, then XX_s2, XX_s3, ... (KITTI
+    names a sequence by its folder only, and the suffix keeps a city's sessions together)."""
+    return [sequence] + [f"{sequence}_s{k}" for k in range(2, sessions + 1)]
+
+
+@dataclass
+class Session:
+    """One drive through a city that several drives share."""
+
+    index: int  # 1 for the first
+    name: str  # its sequence folder
+    trajectory: Trajectory  # in the city's frame, like every session's
+    traffic: Traffic | None
+    info: dict
+
+
+def build_sessions(
+    cfg: SimulationConfig, route: str | None = None, sessions: int = 2, max_scans: int | None = None
+) -> tuple[World, list[Session], np.ndarray]:
+    """The city of a route preset built for ``sessions`` drives, each drive's trajectory, traffic and
+    description, and T_cam_velo. The first drive takes its draws from ``cfg.seed`` as a lone one does
+    (but in a city grown to hold the later routes, so not the lone drive's city); each later one
+    from seeds of its own. ``World.session(k)`` is the city as drive k finds it."""
+    preset = _preset(route or cfg.route)
+    if sessions < 2:
+        raise ValueError("build_sessions is for two sessions or more; build_scenario builds one")
+    if sessions > 1 + len(preset.later):
+        raise InputError(None, f"preset {preset.name} has routes for at most {1 + len(preset.later)} "
+                               f"sessions, not {sessions}")
+    rng = np.random.default_rng(cfg.seed)
+    plan = grid_plan(preset, rng, sessions)
+    later = [np.random.default_rng([cfg.seed, SESSION_SEED, k, 0]) for k in range(2, sessions + 1)]
+    world = build_world(plan.roads, plan.bbox, rng, later=later)
+    names = session_names(cfg.sequence, sessions)
+    drives = []
+    for k, lane_path in enumerate([plan.centreline, *plan.later], start=1):
+        drive_rng = rng if k == 1 else np.random.default_rng([cfg.seed, SESSION_SEED, k, 1])
+        traj = time_lane_path(lane_path, world.layout, preset.cruise_mps, drive_rng, cfg.rate_hz)
+        if max_scans is not None:
+            traj = traj.truncated(max_scans)
+        traffic = oncoming_traffic(traj, 3.8, preset.traffic_per_km, drive_rng) if cfg.traffic else None
+        drives.append((traj, traffic))
+    first = drives[0][0].scan_poses()
+    out = []
+    for k, (name, (traj, traffic)) in enumerate(zip(names, drives, strict=True), start=1):
+        movables = world.sessions[k - 1]
+        dynamic = movables.mesh()
+        triangles = world.static_mesh.n_triangles + (0 if dynamic is None else dynamic.n_triangles)
+        view = World(world.mesh, world.layout, world.roads, traffic, {**world.counts, **movables.counts()})
+        info = _describe(cfg, {"preset": preset.name}, view, triangles, traj)
+        info["session"] = {
+            "index": k,
+            "sessions": names,
+            "frame": f"poses.txt of every session is in the frame of the first pose of {names[0]}",
+        }
+        if k > 1:
+            info["session"]["overlap_with_first"] = session_overlap(
+                traj.scan_poses(), first, sight_m=cfg.max_range_m)
+            info["session"]["parked_vehicles"] = movables.changes
+        out.append(Session(k, name, traj, traffic, info))
+    return world, out, nominal_velo_to_cam()
 
 
 def simulate(
@@ -152,8 +224,61 @@ def simulate(
     ``threads``: the ray caster's threads (0: all cores)."""
     cfg = cfg or SimulationConfig()
     world, traj, tr, info = build_scenario(cfg, route, trajectory_file, calib_file, max_scans)
-    sim = LidarSimulator(world, lidar_model(cfg), cfg.seed, threads=threads)
-    writer = SequenceWriter(out_dir, cfg.sequence, tr)
+    title = f"{info.get('preset') or info.get('trajectory_file')}, seed {cfg.seed}"
+    return _write_sequence(out_dir, cfg.sequence, cfg, world, traj, tr, info, traj.scan_poses()[0], title,
+                           progress, threads)
+
+
+def simulate_sessions(
+    out_dir: str | Path,
+    cfg: SimulationConfig | None = None,
+    route: str | None = None,
+    sessions: int = 2,
+    max_scans: int | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
+    threads: int = 0,
+) -> list[SimulatedSequence]:
+    """Several drives through one city (multi-session SLAM): ``out_dir/sequences/XX`` for the first,
+    ``XX_s2``, ... for the later ones (``session_names``), every ground truth in the first drive's
+    frame; ``progress(session, done, total)`` after each scan. The parked vehicles and pedestrians
+    of the later drives differ, the static city is the same."""
+    cfg = cfg or SimulationConfig()
+    if sessions == 1:
+        tick = None if progress is None else (lambda done, total: progress(1, done, total))
+        return [simulate(out_dir, cfg, route, max_scans=max_scans, progress=tick, threads=threads)]
+    world, drives, tr = build_sessions(cfg, route, sessions, max_scans)
+    anchor = drives[0].trajectory.scan_poses()[0]
+    routes = [(f"session {d.index} ({d.name})", d.trajectory.scan_poses()) for d in drives]
+    out = []
+    for d in drives:
+        session_world = world if d.index == 1 else world.session(d.index)
+        session_world.traffic = d.traffic
+        tick = None if progress is None else (lambda done, total, k=d.index: progress(k, done, total))
+        title = f"{d.info['preset']}, seed {cfg.seed}, session {d.index} of {len(drives)}"
+        overlap = d.info["session"].get("overlap_with_first")
+        note = "" if overlap is None else f", {overlap['shared_m']:.0f} m on session 1's streets"
+        others = [r for k, r in enumerate(routes, start=1) if k != d.index]
+        stream = 0 if d.index == 1 else d.index
+        # Drawn as revisits too: where a later drive runs along the first one's streets.
+        shared = d.info["session"].get("overlap_with_first", {}).get("segments", [])
+        out.append(_write_sequence(out_dir, d.name, cfg, session_world, d.trajectory, tr, d.info, anchor,
+                                   title, tick, threads, stream=stream, others=others, shared=shared,
+                                   note=note))
+    return out
+
+
+def _write_sequence(
+    out_dir: str | Path, name: str, cfg: SimulationConfig, world: World, traj: Trajectory, tr: np.ndarray,
+    info: dict, anchor: np.ndarray, title: str, progress: Callable[[int, int], None] | None, threads: int,
+    stream: int = 0, others: list[tuple[str, np.ndarray]] | None = None, shared: Sequence[dict] = (),
+    note: str = "",
+) -> SimulatedSequence:  # fmt: skip
+    """Cast and write every scan of ``traj`` into ``out_dir/sequences/<name>``, then its metadata with
+    the poses relative to ``anchor`` (the world pose that poses.txt calls the identity), and the
+    top-down picture (``others``: further routes to draw over it, labelled; ``shared``: stretches
+    along another route, drawn as revisits; ``note``: the end of its title)."""
+    sim = LidarSimulator(world, lidar_model(cfg), cfg.seed, threads=threads, stream=stream)
+    writer = SequenceWriter(out_dir, name, tr)
     n = len(traj.scan_times)
     writer.remove_stale_scans(n)
     class_points = np.zeros(1 << 16, dtype=np.int64)
@@ -184,13 +309,13 @@ def simulate(
     info["label_fractions"] = {str(c): round(float(class_points[c] / total), 4)
                                for c in np.flatnonzero(class_points)}
     poses = traj.scan_poses()
-    poses = np.linalg.inv(poses[0])[None] @ poses  # KITTI: the first pose is the identity
+    poses = np.linalg.inv(anchor)[None] @ poses  # KITTI: the (first session's) first pose is the identity
     times = traj.scan_times - traj.scan_times[0]
     writer.write_metadata(times, poses, info)
     if cfg.plot:
         from regrace_slam.simulation.plots import save_top_down
 
-        title = f"{info.get('preset') or info.get('trajectory_file')}, seed {cfg.seed}: " \
-                f"{info['route_length_m']:.0f} m, {info['revisits']} revisits"
-        save_top_down(world, traj.scan_poses(), writer.plot_path, title, info["segments"])
+        title = f"{title}: {info['route_length_m']:.0f} m, {info['revisits']} revisits{note}"
+        marked = info["segments"] + list(shared)
+        save_top_down(world, traj.scan_poses(), writer.plot_path, title, marked, others)
     return SimulatedSequence(root=writer.root, n_scans=n, info=info)

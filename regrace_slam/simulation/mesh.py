@@ -5,6 +5,7 @@ thousands of buildings and trees costs a handful of numpy operations, not a loop
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,8 +156,24 @@ class MeshBuilder:
         v = _ICO_VERTS[None] * jitter * radii[:, None, :] + centre[:, None, :]
         self.add_instances(_ICO_VERTS, _ICO_FACES, v, semantic, instance, reflectivity)
 
+    @property
+    def n_chunks(self) -> int:
+        return len(self._chunks)
+
     def build(self) -> Mesh:
         if not self._chunks:
             raise ValueError("empty mesh")
         parts = list(zip(*self._chunks, strict=True))
         return Mesh(*(np.concatenate(p) for p in parts))
+
+
+def concatenate(meshes: Sequence[Mesh]) -> Mesh:
+    """One mesh of several, faces renumbered: a static city and the parked cars of one session."""
+    offsets = np.cumsum([0] + [m.vertices.shape[0] for m in meshes[:-1]])
+    return Mesh(
+        np.concatenate([m.vertices for m in meshes]),
+        np.concatenate([m.faces + np.uint32(o) for m, o in zip(meshes, offsets, strict=True)]),
+        np.concatenate([m.semantic for m in meshes]),
+        np.concatenate([m.instance for m in meshes]),
+        np.concatenate([m.reflectivity for m in meshes]),
+    )

@@ -39,9 +39,15 @@ def top_down_image(world: World, resolution: float) -> tuple[np.ndarray, tuple[f
     return rgb, (x0, x1, y0, y1)
 
 
+OTHER_ROUTE_COLOURS = ("blue", "darkorange", "saddlebrown", "navy")  # not the classes' colours
+
+
 def save_top_down(world: World, scan_poses: np.ndarray, path: str | Path, title: str = "",
-                  revisits: list[dict] | None = None) -> None:
-    """Write a PNG of the world from above with the route (start, end, revisited stretches)."""
+                  revisits: list[dict] | None = None, others: list[tuple[str, np.ndarray]] | None = None
+                  ) -> None:  # fmt: skip
+    """Write a PNG of the world from above with the route (start, end, revisited stretches) and
+    ``others``, (label, scan poses) of the other drives through the same world, so that where the
+    drives of several sessions overlap shows at a glance."""
     from regrace_slam.plots import plt, save_figure
 
     x0, x1, y0, y1 = world.layout.extent
@@ -51,9 +57,14 @@ def save_top_down(world: World, scan_poses: np.ndarray, path: str | Path, title:
     aspect = (y1 - y0) / (x1 - x0)
     fig, ax = plt.subplots(figsize=(size, size * aspect + 0.6), dpi=150)
     ax.imshow(rgb, origin="lower", extent=extent, interpolation="nearest")
+    for (label, poses), colour in zip(others or [], OTHER_ROUTE_COLOURS * 4, strict=False):
+        other = poses[:, :2, 3]
+        ax.plot(other[:, 0], other[:, 1], color="white", lw=2.6)
+        ax.plot(other[:, 0], other[:, 1], color=colour, lw=1.4, ls=(0, (4, 2)), label=label)
+        ax.scatter(*other[0], s=60, c=colour, marker="^", edgecolors="black", zorder=5)
     xy = scan_poses[:, :2, 3]
     ax.plot(xy[:, 0], xy[:, 1], color="white", lw=2.6)
-    ax.plot(xy[:, 0], xy[:, 1], color="black", lw=1.2, label="route")
+    ax.plot(xy[:, 0], xy[:, 1], color="black", lw=1.2, label="this route" if others else "route")
     for seg in revisits or []:
         a, b = seg["first_scan"], seg["last_scan"] + 1
         colour = "cyan" if seg["direction"] == "same" else "red"
@@ -70,6 +81,6 @@ def save_top_down(world: World, scan_poses: np.ndarray, path: str | Path, title:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    ax.legend(loc="best" if others else "upper right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
     save_figure(fig, path, dpi="figure", tight=False)

@@ -3,7 +3,7 @@ or any KITTI pose file with a street network laid along it."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -27,6 +27,10 @@ class Preset:
     traffic_per_km: float = 8.0
     block_y_m: tuple[float, float] | None = None  # along y, when it differs from x
     tail_m: float | None = None  # drive only this far along the route's last street
+    # The routes of later sessions through the same city (multi-session SLAM), session 2 first: each
+    # starts in streets of its own beyond the first route's sight and then joins the first route's
+    # streets, partly against its direction. The grid grows to hold them (only when they are driven).
+    later: tuple[tuple[tuple[int, int], ...], ...] = ()
 
 
 def _loop(i0, j0, i1, j1):
@@ -36,15 +40,36 @@ def _loop(i0, j0, i1, j1):
     return path
 
 
+def _walk(*corners: tuple[int, int]) -> tuple[tuple[int, int], ...]:
+    """The intersections along straight runs from corner to corner (each run along a row or column)."""
+    path = [corners[0]]
+    for (i0, j0), (i1, j1) in zip(corners[:-1], corners[1:], strict=True):
+        if i0 != i1 and j0 != j1:
+            raise ValueError(f"{(i0, j0)} -> {(i1, j1)} is not along a row or a column")
+        steps = max(abs(i1 - i0), abs(j1 - j0))
+        di, dj = np.sign(i1 - i0), np.sign(j1 - j0)
+        path += [(int(i0 + k * di), int(j0 + k * dj)) for k in range(1, steps + 1)]
+    return tuple(path)
+
+
 PRESETS: dict[str, Preset] = {
-    # One block around and past the start again: a same-direction revisit in ~20 s.
+    # One block around and past the start again: a same-direction revisit in ~20 s. Session 2 comes
+    # from three blocks east (~150 m of new streets) and drives the block against its direction,
+    # session 3 from three blocks west and along it.
     "tiny": Preset("tiny", (2, 2), (40.0, 44.0), tuple(_loop(0, 0, 1, 1) + [(1, 0)]), 10.0, 10.0,
-                   block_y_m=(27.0, 30.0), tail_m=32.0),
+                   block_y_m=(27.0, 30.0), tail_m=32.0,
+                   later=(_walk((4, 2), (4, 1), (1, 1), (1, 0), (0, 0), (0, 1)),
+                          _walk((-3, 2), (-3, 1), (0, 1), (0, 0), (1, 0), (1, 1)))),
     # A loop, the first streets again (same direction), then a detour back along them (opposite).
+    # Session 2 comes from four blocks east (~340 m of new streets), then drives some of the first
+    # route's streets along it and more against it, and one it only saw; session 3 is its mirror
+    # image, from the west.
     "town": Preset(
         "town", (4, 3), (60.0, 84.0),
         tuple(_loop(0, 0, 3, 2) + [(1, 0), (2, 0), (2, 1), (3, 1), (3, 0), (2, 0), (1, 0)]),
         12.0,
+        later=(_walk((7, 2), (7, 1), (3, 1), (3, 2), (2, 2), (2, 0), (0, 0), (0, 2)),
+               _walk((-4, 2), (-4, 1), (0, 1), (0, 2), (1, 2), (1, 0), (3, 0), (3, 2))),
     ),
     # Training worlds: every street of a 3 x 3 grid driven two to four times, in both directions
     # (so in both lanes, some 3 m apart): the positives a descriptor must learn are other passes.
@@ -56,6 +81,8 @@ PRESETS: dict[str, Preset] = {
                (2, 2), (2, 1), (2, 0), (1, 0), (1, 1), (2, 1)]
         ),
         12.0,
+        later=(_walk((6, 0), (6, 1), (2, 1), (1, 1), (1, 0), (0, 0), (0, 2), (2, 2)),
+               _walk((-4, 0), (-4, 1), (0, 1), (1, 1), (1, 0), (2, 0), (2, 2), (0, 2))),
     ),
     # About KITTI 00's 3.7 km, with revisits of both kinds.
     "kitti-like": Preset(
@@ -67,6 +94,8 @@ PRESETS: dict[str, Preset] = {
                (2, 3), (1, 3), (0, 3)]
         ),
         9.0,
+        later=(_walk((9, 3), (9, 2), (5, 2), (2, 2), (2, 0), (0, 0), (0, 3), (2, 3)),
+               _walk((-4, 3), (-4, 2), (0, 2), (3, 2), (3, 0), (5, 0), (5, 3), (3, 3))),
     ),
 }
 
@@ -79,6 +108,7 @@ class RoutePlan:
     bbox: tuple[float, float, float, float]
     trajectory: Trajectory | None  # None until the ground exists (grid routes need its height)
     centreline: np.ndarray | None = None  # (M, 2) lane path of a grid route, before timing
+    later: list[np.ndarray] = field(default_factory=list)  # lane paths of the later sessions' routes
 
 
 def _bbox(xy: np.ndarray, margin: float) -> tuple[float, float, float, float]:
@@ -102,24 +132,32 @@ def _terrain(rng: np.random.Generator):
     return height
 
 
-def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
-    """Streets of an irregular grid (jittered intersections, bent streets) and the route's lane path."""
+def grid_plan(preset: Preset, rng: np.random.Generator, sessions: int = 1) -> RoutePlan:
+    """Streets of an irregular grid (jittered intersections, bent streets) and the route's lane path;
+    with ``sessions`` > 1 the grid also holds the routes of the later sessions, whose lane paths go to
+    ``RoutePlan.later``. One session draws exactly what it always drew, so a preset's world stays put."""
+    if not 1 <= sessions <= 1 + len(preset.later):
+        raise ValueError(f"preset {preset.name}: routes for 1 to {1 + len(preset.later)} sessions")
     nx, ny = preset.grid
-    bx = np.r_[0.0, np.cumsum(rng.uniform(*preset.block_m, nx + 1))]
-    by = np.r_[0.0, np.cumsum(rng.uniform(*(preset.block_y_m or preset.block_m), ny + 1))]
-    # Intersections (i, j) for i in -1..nx, j in -1..ny (one ring beyond the route).
-    nodes = np.stack(np.meshgrid(bx, by, indexing="ij"), -1) - [bx[1], by[1]]
+    later = preset.later[: sessions - 1]
+    nodes_used = [(0, 0), (nx - 1, ny - 1), *(ij for route in later for ij in route)]
+    i_lo, j_lo = (min(ij[d] for ij in nodes_used) for d in (0, 1))
+    i_hi, j_hi = (max(ij[d] for ij in nodes_used) for d in (0, 1))
+    bx = np.r_[0.0, np.cumsum(rng.uniform(*preset.block_m, i_hi - i_lo + 2))]
+    by = np.r_[0.0, np.cumsum(rng.uniform(*(preset.block_y_m or preset.block_m), j_hi - j_lo + 2))]
+    # Intersections (i, j) for i in i_lo - 1 .. i_hi + 1, j likewise (one ring beyond the routes).
+    nodes = np.stack(np.meshgrid(bx, by, indexing="ij"), -1) - [bx[1 - i_lo], by[1 - j_lo]]
     nodes = nodes + rng.uniform(-5.0, 5.0, nodes.shape)
     height = _terrain(rng)
 
     def node(i, j):
-        return nodes[i + 1, j + 1]
+        return nodes[i - i_lo + 1, j - j_lo + 1]
 
     edges: dict[tuple, tuple[np.ndarray, Road]] = {}
-    for i in range(-1, nx + 1):
-        for j in range(-1, ny + 1):
+    for i in range(i_lo - 1, i_hi + 2):
+        for j in range(j_lo - 1, j_hi + 2):
             for di, dj in ((1, 0), (0, 1)):
-                if i + di > nx or j + dj > ny:
+                if i + di > i_hi + 1 or j + dj > j_hi + 1:
                     continue
                 a, b = node(i, j), node(i + di, j + dj)
                 tau = np.linspace(0.0, 1.0, max(int(np.linalg.norm(b - a) / 2.0), 2) + 1)[:, None]
@@ -134,8 +172,19 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
                 )
                 edges[((i, j), (i + di, j + dj))] = (xy, road)
 
+    roads = [r for _, r in edges.values()]
+    bbox = _bbox(np.concatenate([r.points[:, :2] for r in roads]), 30.0)
+    return RoutePlan(roads=roads, bbox=bbox, trajectory=None,
+                     centreline=_lane_path(preset, preset.route, edges, preset.tail_m),
+                     later=[_lane_path(preset, route, edges, None) for route in later])
+
+
+def _lane_path(preset: Preset, route: tuple[tuple[int, int], ...], edges: dict, tail_m: float | None
+               ) -> np.ndarray:  # fmt: skip
+    """The right-hand lane along ``route``'s streets, right turns cut short, the last street ended
+    after ``tail_m`` metres (None: at its far intersection)."""
     pieces, lanes = [], []
-    for a, b in zip(preset.route[:-1], preset.route[1:], strict=True):
+    for a, b in zip(route[:-1], route[1:], strict=True):
         if (a, b) in edges:
             xy, road = edges[(a, b)]
         elif (b, a) in edges:
@@ -150,13 +199,10 @@ def grid_plan(preset: Preset, rng: np.random.Generator) -> RoutePlan:
         pieces.append(xy + lanes[-1] * right)
     _cut_right_turns(pieces, lanes)
     pieces = [p[:-1] for p in pieces]
-    if preset.tail_m is not None:
+    if tail_m is not None:
         last, s = resample_polyline(pieces[-1], 1.0)
-        pieces[-1] = last[s <= preset.tail_m]
-    lane_path = np.concatenate(pieces + [pieces[-1][-1:]])
-    roads = [r for _, r in edges.values()]
-    bbox = _bbox(np.concatenate([r.points[:, :2] for r in roads]), 30.0)
-    return RoutePlan(roads=roads, bbox=bbox, trajectory=None, centreline=lane_path)
+        pieces[-1] = last[s <= tail_m]
+    return np.concatenate(pieces + [pieces[-1][-1:]])
 
 
 def _cut_right_turns(pieces: list[np.ndarray], lanes: list[float]) -> None:

@@ -24,6 +24,7 @@ WINDOW_BAND_M = (0.9, 2.4)  # sill and head of a floor's windows above its floor
 WINDOW_BAY_M = 2.6  # facade width per window
 GLASS_NO_RETURN = 0.5  # glass hits with nothing detected (specular reflection, a dark room)
 ROOM_DEPTH_M = (0.5, 5.0)  # where the rest come back from behind the glass
+NOISE_STREAM = 0x5E55  # marks the noise seeds of a later session's scans
 
 
 def hdl64e_elevations() -> np.ndarray:
@@ -71,13 +72,16 @@ def _mesh_scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
 
 class LidarSimulator:
     """Casts scans of ``world`` along a trajectory; the sensor's per-beam errors are fixed by ``seed``.
-    ``threads``: Embree's threads per cast (0: all cores; a Ray task keeps to the CPUs it declared)."""
+    ``threads``: Embree's threads per cast (0: all cores; a Ray task keeps to the CPUs it declared).
+    ``stream``: 0, or a later session's number, so that the same car (the same beam errors) on
+    another drive draws its own noise for scan i rather than the first drive's."""
 
-    def __init__(self, world: World, model: LidarModel, seed: int, threads: int = 0):
+    def __init__(self, world: World, model: LidarModel, seed: int, threads: int = 0, stream: int = 0):
         self.world = world
         self.model = model
         self.seed = seed
         self.threads = threads
+        self._noise_key = [seed] if stream == 0 else [seed, NOISE_STREAM, stream]
         self.scene = _mesh_scene(world.mesh)
         rng = np.random.default_rng([seed, 0x5E5])
         nominal = np.deg2rad(hdl64e_elevations())
@@ -196,13 +200,13 @@ class LidarSimulator:
             refl[ground] = self.world.layout.reflectivity[cells]
         cos_inc = np.clip(np.abs((raw.normal[idx] * d).sum(axis=1)), 1e-3, 1.0)
 
-        rng = np.random.default_rng([self.seed, raw.index])
+        rng = np.random.default_rng([*self._noise_key, raw.index])
         power = refl * np.sqrt(cos_inc) / (r / 50.0) ** 2
         thr = m.detection_threshold
         p_detect = (1.0 - m.dropout) / (1.0 + np.exp(-(power - thr) / (0.25 * thr)))
         detected = rng.random(r.size, dtype=np.float32) < p_detect
         if m.foliage_depth_m > 0 or m.glazing > 0:
-            surface_rng = np.random.default_rng([self.seed, raw.index, 1])
+            surface_rng = np.random.default_rng([*self._noise_key, raw.index, 1])
             r, lost = self._unrepeatable(raw, idx, r, semantic, surface_rng)
             detected &= ~lost & (r <= m.max_range_m)  # a room or a leaf past the range: no return
         keep = np.flatnonzero(detected)

@@ -95,3 +95,41 @@ def revisit_statistics(poses: np.ndarray, times: np.ndarray, radius: float = 5.0
             for a, b, o in runs
         ],
     }
+
+
+def session_overlap(poses: np.ndarray, reference: np.ndarray, radius: float = 5.0,
+                    sight_m: float = 120.0) -> dict:
+    """How a later session's drive ``poses`` (N, 4, 4) meets an earlier one's ``reference`` poses (same
+    frame), so that a user knows what relocalization it asks for: how far it drives before it comes
+    within ``sight_m`` (the sensor's range) and within ``radius`` (on the same street) of the reference,
+    and how much of it then runs along the reference, with or against its direction (the heading of
+    the nearest reference pose)."""
+    xy, ref = poses[:, :2, 3], reference[:, :2, 3]
+    dist, nearest = cKDTree(ref).query(xy)
+    shared = dist <= radius
+    opposite = shared & (np.einsum("ij,ij->i", poses[:, :2, 0], reference[nearest, :2, 0]) < 0.0)
+    step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    travel = np.r_[0.0, np.cumsum(step)]
+    on = shared[:-1] & shared[1:]  # a step counts as shared when both its ends are
+    against = opposite[:-1] & opposite[1:]
+    seen = dist <= sight_m
+    # Runs of shared poses, as revisit_statistics gives them within one session.
+    edges = np.flatnonzero(np.diff(np.r_[0, shared.astype(np.int8), 0]))
+    segments = [
+        {"first_scan": int(a), "last_scan": int(b - 1),
+         "length_m": round(float(travel[b - 1] - travel[a]), 1),
+         "direction": "opposite" if opposite[a:b].mean() > 0.5 else "same"}
+        for a, b in zip(edges[::2], edges[1::2], strict=True)
+        if travel[b - 1] - travel[a] >= 10.0
+    ]
+    return {
+        "start_distance_m": round(float(dist[0]), 1),
+        # None: it never comes that close.
+        "driven_before_sight_m": round(float(travel[np.argmax(seen)]), 1) if seen.any() else None,
+        "driven_before_entry_m": round(float(travel[np.argmax(shared)]), 1) if shared.any() else None,
+        "shared_m": round(float(step[on].sum()), 1),
+        "shared_opposite_m": round(float(step[against].sum()), 1),
+        "shared_same_m": round(float(step[on & ~against].sum()), 1),
+        "route_length_m": round(float(travel[-1]), 1),
+        "segments": segments,
+    }

@@ -7,6 +7,7 @@ trees and parked cars that fix the motion along the road (DESIGN.md section 8)."
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,7 +23,7 @@ from regrace_slam.simulation.layout import (
     ground_mesh,
     resample_polyline,
 )
-from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT, Mesh, MeshBuilder
+from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT, Mesh, MeshBuilder, concatenate
 
 CAR, TRUCK, BUILDING, FENCE, VEGETATION, TRUNK, POLE, SIGN, PERSON, MOVING_CAR = (
     10, 18, 50, 51, 70, 71, 80, 81, 30, 252,
@@ -61,12 +62,63 @@ class Traffic:
 
 
 @dataclass
+class Movables:
+    """The parked vehicles and pedestrians of one session, one row each: what changes between two
+    drives through the same city while its buildings, trees, poles and fences stay."""
+
+    base: np.ndarray  # (K, 3) vehicles: where each stands (centre of its footprint, on the ground)
+    yaw: np.ndarray  # (K,)
+    truck: np.ndarray  # (K,) bool
+    size: np.ndarray  # (K, 3) a car's length, width, body height; a truck's length, height, 0
+    reflectivity: np.ndarray  # (K,)
+    instance: np.ndarray  # (K,) int64
+    person_base: np.ndarray  # (P, 3) pedestrians: their feet
+    person_shape: np.ndarray  # (P, 3) radius, height, reflectivity
+    person_instance: np.ndarray  # (P,) int64
+    changes: dict[str, int] = field(default_factory=dict)  # against session 1: kept, moved, ...
+
+    def mesh(self) -> Mesh | None:
+        """Their triangles (None when there is nothing)."""
+        b = MeshBuilder()
+        car = ~self.truck
+        add_car_bodies(b, self.base[car], self.yaw[car], self.size[car], CAR, self.instance[car],
+                       self.reflectivity[car])
+        rows = [row for k in np.flatnonzero(self.truck)
+                for row in _truck_boxes(self.base[k], self.yaw[k], *self.size[k, :2], self.reflectivity[k],
+                                        self.instance[k])]
+        if rows:
+            a = np.asarray(rows, dtype=np.float64)
+            b.add_boxes(a[:, 0:3], a[:, 3:6], a[:, 6], a[:, 7], a[:, 8], a[:, 9])
+        b.add_prisms(self.person_base, self.person_shape[:, 0], self.person_shape[:, 1], PERSON,
+                     self.person_instance, self.person_shape[:, 2], sides=8)
+        return b.build() if b.n_chunks else None
+
+    def counts(self) -> dict[str, int]:
+        return {"car": int((~self.truck).sum()), "truck": int(self.truck.sum()),
+                "person": len(self.person_base)}
+
+
+@dataclass
 class World:
     mesh: Mesh
     layout: GroundLayout
     roads: list[Road]
     traffic: Traffic | None
     counts: dict[str, int] = field(default_factory=dict)
+    # Built for several sessions: everything but the movables, and each session's movables.
+    static_mesh: Mesh | None = None
+    sessions: list[Movables] = field(default_factory=list)
+
+    def session(self, k: int) -> World:
+        """The city as session ``k`` (1: the first) finds it: the same static mesh, its own parked
+        vehicles and pedestrians; no traffic yet (each session meets its own)."""
+        if self.static_mesh is None or not 1 <= k <= len(self.sessions):
+            raise ValueError(f"the world was built for {max(len(self.sessions), 1)} session(s), not {k}")
+        movables = self.sessions[k - 1]
+        dynamic = movables.mesh()
+        mesh = self.static_mesh if dynamic is None else concatenate([self.static_mesh, dynamic])
+        return World(mesh, self.layout, self.roads, None, {**self.counts, **movables.counts()},
+                     self.static_mesh, self.sessions)
 
 
 def add_car_bodies(b: MeshBuilder, base, yaw, size, semantic, instance, refl) -> None:
@@ -85,13 +137,32 @@ def add_car_bodies(b: MeshBuilder, base, yaw, size, semantic, instance, refl) ->
             b.add_boxes(wb, np.tile([0.66, 0.24, 0.66], (len(base), 1)), yaw, semantic, instance, 0.08)
 
 
+def _truck_boxes(base: np.ndarray, yaw: float, length: float, hgt: float, refl: float, inst: int
+                 ) -> list[tuple]:  # fmt: skip
+    """A truck as box rows (x, y, z, sx, sy, sz, yaw, semantic, instance, reflectivity): box body,
+    cab and three axles."""
+    fwd = np.array([np.cos(yaw), np.sin(yaw)])
+    rows = [(*(base[:2] - fwd * 1.1), base[2] + 0.5, length - 2.2, 2.45, hgt, yaw, TRUCK, inst, refl),
+            (*(base[:2] + fwd * (length / 2 - 1.0)), base[2] + 0.5, 2.0, 2.35, 2.2, yaw, TRUCK, inst, refl)]
+    for fa in (-0.38, 0.0, 0.38):
+        rows.append((*(base[:2] + fwd * fa * length), base[2], 0.9, 2.3, 0.9, yaw, TRUCK, inst, 0.08))
+    return rows
+
+
 class _Placer:
     """Places objects into the city while keeping them off the streets and off each other."""
 
-    def __init__(self, layout: GroundLayout, rng: np.random.Generator, occ_cell: float = 0.5):
+    def __init__(self, layout: GroundLayout, rng: np.random.Generator, occ_cell: float = 0.5,
+                 defer_movables: bool = False):
         self.layout = layout
         self.rng = rng
         self.b = MeshBuilder()
+        # Parked vehicles and pedestrians are always recorded; deferred, they are left out of the mesh
+        # (a world for several sessions adds each session's own).
+        self.defer_movables = defer_movables
+        self.vehicles: list[tuple] = []  # (x, y, z, yaw, truck, size0, size1, size2, refl, instance)
+        self.people: list[tuple] = []  # (x, y, z, radius, height, refl, instance)
+        self.free_slots: list[tuple] = []  # (x, y, z, yaw, truck slot): parking left empty
         self.occ_cell = occ_cell
         h, w = layout.shape
         scale = layout.cell / occ_cell
@@ -313,26 +384,36 @@ class _Placer:
 
     def person(self, base: np.ndarray) -> None:
         inst = self.new_instance("person")
-        self.b.add_prisms(base[None], self.rng.uniform(0.18, 0.26), self.rng.uniform(1.6, 1.9), PERSON, inst,
-                          self.rng.uniform(0.2, 0.5), sides=8)
+        rng = self.rng
+        radius, hgt, refl = rng.uniform(0.18, 0.26), rng.uniform(1.6, 1.9), rng.uniform(0.2, 0.5)
+        self.people.append((*base, radius, hgt, refl, inst))
+        if not self.defer_movables:
+            self.b.add_prisms(base[None], radius, hgt, PERSON, inst, refl, sides=8)
 
     def parked(self, base: np.ndarray, yaw: float, truck: bool) -> None:
         rng = self.rng
         if truck:
             inst = self.new_instance("truck")
             length = rng.uniform(6.5, 9.0)
-            fwd = np.array([np.cos(yaw), np.sin(yaw)])
             hgt = rng.uniform(2.4, 3.3)
             refl = rng.uniform(0.2, 0.6)
-            self.box(base[:2] - fwd * 1.1, base[2] + 0.5, (length - 2.2, 2.45, hgt), yaw, TRUCK, inst, refl)
-            self.box(base[:2] + fwd * (length / 2 - 1.0), base[2] + 0.5, (2.0, 2.35, 2.2), yaw, TRUCK, inst,
-                     refl)
-            for fa in (-0.38, 0.0, 0.38):
-                self.box(base[:2] + fwd * fa * length, base[2], (0.9, 2.3, 0.9), yaw, TRUCK, inst, 0.08)
+            self.vehicles.append((*base, yaw, True, length, hgt, 0.0, refl, inst))
+            if not self.defer_movables:
+                self.boxes.extend(_truck_boxes(base, yaw, length, hgt, refl, inst))
         else:
             inst = self.new_instance("car")
             size = np.array([[rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.9), rng.uniform(0.65, 0.85)]])
-            add_car_bodies(self.b, base[None], np.array([yaw]), size, CAR, inst, rng.uniform(0.05, 0.6))
+            refl = rng.uniform(0.05, 0.6)
+            self.vehicles.append((*base, yaw, False, *size[0], refl, inst))
+            if not self.defer_movables:
+                add_car_bodies(self.b, base[None], np.array([yaw]), size, CAR, inst, refl)
+
+    def movables(self) -> Movables:
+        """The parked vehicles and pedestrians placed so far."""
+        v = np.asarray(self.vehicles, dtype=np.float64).reshape(-1, 10)
+        h = np.asarray(self.people, dtype=np.float64).reshape(-1, 7)
+        return Movables(v[:, 0:3], v[:, 3], v[:, 4] > 0, v[:, 5:8], v[:, 8], v[:, 9].astype(np.int64),
+                        h[:, 0:3], h[:, 3:6], h[:, 6].astype(np.int64))
 
 
 def _frames(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -359,10 +440,15 @@ def build_world(
     park_fraction: float = 0.12,
     infill_spacing: float = 9.0,
     traffic: Traffic | None = None,
+    later: Sequence[np.random.Generator] = (),
 ) -> World:
-    """Everything around ``roads``: ground, buildings along every street side, furniture, infill."""
+    """Everything around ``roads``: ground, buildings along every street side, furniture, infill.
+
+    ``later``: one generator per later session, each to park, move and remove vehicles and to place
+    pedestrians anew; the world then keeps its static mesh and every session's movables apart
+    (``World.session``). Without it, the world is drawn exactly as it always was."""
     layout = build_layout(roads, bbox, rng)
-    p = _Placer(layout, rng)
+    p = _Placer(layout, rng, defer_movables=bool(later))
     street_trees: list[np.ndarray] = []
 
     # Buildings first (they claim the plots), then the street furniture around them.
@@ -448,15 +534,20 @@ def build_world(
                     truck = rng.random() < 0.1
                     slot = rng.uniform(9.0, 11.0) if truck else rng.uniform(5.2, 6.8)
                     mid = q + slot / 2
-                    if mid < length and rng.random() < 0.45:
+                    if mid < length:
+                        taken = rng.random() < 0.45
                         ends = np.array([mid - slot / 2 + 0.3, mid, mid + slot / 2 - 0.3])
                         xy, tan, lf = _at(pts, s, t, ends)
                         cxy = xy + side * lf * (road.half_width + PARKING_LANE_M / 2 + 0.05)
                         if np.all(layout.label_at(cxy) == PARKING):
                             heading = tan[1] if side < 0 else -tan[1]
-                            yaw = float(np.arctan2(heading[1], heading[0])) + rng.normal(0, 0.03)
+                            yaw = float(np.arctan2(heading[1], heading[0]))
                             c = cxy[1]
-                            p.parked(np.r_[c, layout.height_at(c[None])[0]], yaw, truck)
+                            base = np.r_[c, layout.height_at(c[None])[0]]
+                            if taken:
+                                p.parked(base, yaw + rng.normal(0, 0.03), truck)
+                            else:  # a slot another session may find taken
+                                p.free_slots.append((*base, yaw, truck))
                     q += slot
 
     # Infill: trees scattered over the free plots behind the street fronts.
@@ -475,4 +566,80 @@ def build_world(
     p.flush_boxes()
     verts, faces = ground_mesh(layout, ground_cell, rng)
     p.b.add_raw(verts, faces, GROUND_FROM_LAYOUT, 0, 0.0)
-    return World(mesh=p.b.build(), layout=layout, roads=roads, traffic=traffic, counts=p.counts)
+    if not later:
+        return World(mesh=p.b.build(), layout=layout, roads=roads, traffic=traffic, counts=p.counts)
+    sessions = [p.movables()]
+    next_instance = p.next_instance
+    for session_rng in later:
+        sessions.append(_later_session(p, roads, sessions[0], session_rng, next_instance))
+        drawn = sessions[-1].changes["added"] + len(sessions[-1].person_base)  # new instances
+        next_instance = (next_instance - 1 + drawn) % 65534 + 1
+    static = p.b.build()
+    world = World(mesh=static, layout=layout, roads=roads, traffic=traffic, counts=p.counts,
+                  static_mesh=static, sessions=sessions)
+    first = world.session(1)
+    first.traffic = traffic
+    return first
+
+
+def _later_session(p: _Placer, roads: list[Road], first: Movables, rng: np.random.Generator,
+                   next_instance: int) -> Movables:
+    """The movables of a later session, drawn from the first one's: of its parked vehicles a fifth
+    are gone and a fifth have moved to a slot that was free (keeping their instance), about as many
+    new ones take other free slots, and the pedestrians are all new, elsewhere on the sidewalks."""
+    slots = np.asarray(p.free_slots, dtype=np.float64).reshape(-1, 5)
+    k = len(first.base)
+    fate = rng.random(k)
+    removed, moved = fate < 0.2, (fate >= 0.2) & (fate < 0.4)
+    order = rng.permutation(len(slots))
+    slot_truck = slots[order, 4] > 0
+    used = np.zeros(len(order), dtype=bool)
+    target = np.full(k, -1)
+    for kind in (False, True):  # a moved car takes a car's slot, a truck a truck's
+        who = np.flatnonzero(moved & (first.truck == kind))
+        where = np.flatnonzero(slot_truck == kind)[: len(who)]
+        target[who[: len(where)]] = where
+        used[where] = True
+    removed |= moved & (target < 0)
+    moved &= target >= 0
+    spare = np.flatnonzero(~used)
+    added = spare[: rng.binomial(len(spare), min(1.0, removed.sum() / max(len(spare), 1)))]
+    n_new = len(added)
+    keep = ~removed
+    base, yaw = first.base.copy(), first.yaw.copy()
+    base[moved] = slots[order[target[moved]], 0:3]
+    yaw[moved] = slots[order[target[moved]], 3] + rng.normal(0, 0.03, int(moved.sum()))
+    new_truck = slot_truck[added]
+    truck_size = np.stack([rng.uniform(6.5, 9.0, n_new), rng.uniform(2.4, 3.3, n_new), np.zeros(n_new)], 1)
+    car_size = np.stack([rng.uniform(3.8, 4.9, n_new), rng.uniform(1.7, 1.9, n_new),
+                         rng.uniform(0.65, 0.85, n_new)], 1)
+    new_size = np.where(new_truck[:, None], truck_size, car_size)
+    new_refl = np.where(new_truck, rng.uniform(0.2, 0.6, n_new), rng.uniform(0.05, 0.6, n_new))
+    new_yaw = slots[order[added], 3] + rng.normal(0, 0.03, n_new)
+
+    # Pedestrians: as many as the city's streets call for, on the sidewalks where there is room.
+    people = []
+    for road in roads:
+        pts, s, t = _frames(road.points)
+        for side in (1.0, -1.0):
+            q = rng.uniform(0, s[-1], rng.poisson(s[-1] / 60.0))
+            xy, _, lf = _at(pts, s, t, q)
+            bxy = xy + side * lf * (road.edge + rng.uniform(0.3, 1.0, (len(q), 1)) * road.sidewalk)
+            people.append(bxy[p.clear_of_street(bxy, 0.4) & p.is_free(bxy)])
+    feet = np.concatenate(people)
+    n_people = len(feet)
+    instances = (next_instance - 1 + np.arange(n_new + n_people)) % 65534 + 1
+    return Movables(
+        base=np.concatenate([base[keep], slots[order[added], 0:3]]),
+        yaw=np.concatenate([yaw[keep], new_yaw]),
+        truck=np.concatenate([first.truck[keep], new_truck]),
+        size=np.concatenate([first.size[keep], new_size]),
+        reflectivity=np.concatenate([first.reflectivity[keep], new_refl]),
+        instance=np.concatenate([first.instance[keep], instances[:n_new]]),
+        person_base=np.c_[feet, p.layout.surface_at(feet)],
+        person_shape=np.stack([rng.uniform(0.18, 0.26, n_people), rng.uniform(1.6, 1.9, n_people),
+                               rng.uniform(0.2, 0.5, n_people)], 1),
+        person_instance=instances[n_new:],
+        changes={"kept": int((keep & ~moved).sum()), "moved": int(moved.sum()), "removed": int(removed.sum()),
+                 "added": n_new},
+    )

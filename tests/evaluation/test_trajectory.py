@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from regrace_slam.evaluation.trajectory import (
     ate_rmse,
+    from_first_pose,
     kitti_errors,
     kitti_segments,
     rpe,
@@ -219,6 +220,24 @@ def test_ate_ignores_a_rigid_offset_but_not_a_distortion():
     R, t = umeyama_align(moved[:, :3, 3], gt[:, :3, 3])
     np.testing.assert_allclose(R, np.linalg.inv(offset)[:3, :3], atol=1e-9)
     np.testing.assert_allclose(t, np.linalg.inv(offset)[:3, 3], atol=1e-9)
+
+
+def test_metrics_take_a_ground_truth_that_does_not_start_at_the_identity():
+    # A later session of a multi-session recording: its ground truth is in the first session's frame,
+    # while its estimate starts at the identity.
+    est, gt = _seeded_pair()
+    est, gt = from_first_pose(est), from_first_pose(gt)
+    elsewhere = np.eye(4)
+    elsewhere[:3, :3] = Rotation.from_rotvec([0.01, -0.02, 2.5]).as_matrix()
+    elsewhere[:3, 3] = [180.0, -40.0, 3.0]
+    far = elsewhere @ gt
+    tr = TR_00.copy()  # made rigid, as a calibration is (the rounded one is not quite)
+    u, _, vt = np.linalg.svd(TR_00[:3, :3])
+    tr[:3, :3] = u @ vt
+    assert ate_rmse(est, far) == pytest.approx(ate_rmse(est, gt), rel=1e-9)
+    np.testing.assert_allclose(kitti_errors(est, far, tr), kitti_errors(est, gt, tr), rtol=1e-9)
+    assert rpe(est, far, 10).translation_rmse == pytest.approx(rpe(est, gt, 10).translation_rmse, rel=1e-9)
+    np.testing.assert_allclose(from_first_pose(far), gt, atol=1e-9)  # drawn from where the estimate starts
 
 
 def test_mismatched_lengths_are_rejected():
