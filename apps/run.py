@@ -180,6 +180,30 @@ def sessions_line(sessions: dict) -> str:
     )
 
 
+def _demo_sessions(out: Path, seed: int, sessions: int) -> None:
+    """Drives through one simulated city, each run against the runs before it as priors."""
+    from regrace_slam.config import SimulationConfig
+    from regrace_slam.simulation.generate import session_names, simulate_sessions
+
+    data = out / "data_sessions"
+    names = session_names("00", sessions)
+    if not all((data / "sequences" / name / "poses.txt").is_file() for name in names):
+        console.print(f"[bold]simulating[/] {sessions} drives through the 'tiny' city into {data}")
+        with _progress() as progress:
+            task = progress.add_task("simulate", total=None, rate="", info="")
+
+            def tick(session: int, done: int, total: int) -> None:
+                progress.update(task, completed=done, total=total, info=f"drive {session}")
+
+            simulate_sessions(data, SimulationConfig(seed=seed, route="tiny", sequence="00"), route="tiny",
+                              sessions=sessions, progress=tick)  # fmt: skip
+    runs: list[Path] = []
+    for name in names:
+        run = out / f"session_{name}"
+        run_slam(data / "sequences" / name, run, None, None, None, None, resume=True, priors=runs)
+        runs = [*runs, run]
+
+
 def register(app: typer.Typer) -> None:
     @app.command("run", cls=list_options_command("--prior"))
     def run_command(
@@ -231,13 +255,20 @@ def register(app: typer.Typer) -> None:
     def demo_command(
         out: Path = typer.Option(Path("regrace_demo"), "--out", "-o", help="demo folder"),
         seed: int = typer.Option(0, "--seed"),
+        sessions: int = typer.Option(
+            1, "--sessions", min=1, max=3,
+            help="2 or 3: drives through one small city ('tiny'), each relocalized in the maps before it",
+        ),  # fmt: skip
     ) -> None:
-        """Simulate the 'town' preset and run full SLAM on it.
+        """Simulate the 'town' preset and run full SLAM on it; with --sessions, multi-session SLAM.
 
-        Example: regrace-slam demo --out regrace_demo"""
+        Example: regrace-slam demo --out regrace_demo (--sessions 2: two drives, one map)"""
         from regrace_slam.config import SimulationConfig
         from regrace_slam.simulation.generate import simulate
 
+        if sessions > 1:
+            _demo_sessions(out, seed, sessions)
+            return
         data = out / "data"
         seq_dir = data / "sequences" / "00"
         if not (seq_dir / "poses.txt").is_file():

@@ -419,3 +419,30 @@ def test_a_prior_made_with_other_settings_is_one_error_line(run_dir, tiny, weigh
     assert not (out / "metrics.json").exists()
     res = _cli("run", str(tiny), "--out", str(out), "--prior", str(tmp_path), timeout=300)
     assert res.returncode != 0 and "loop_map.npz: not found" in res.stderr and "Traceback" not in res.stderr
+
+
+@pytest.fixture(scope="module")
+def two_drives(tmp_path_factory) -> Path:
+    """Two drives through one 'tiny' city (``simulate --sessions 2``): the second starts in streets
+    the first never saw, then drives the first one's block against its direction."""
+    from regrace_slam.simulation.generate import simulate_sessions
+
+    root = tmp_path_factory.mktemp("sessions")
+    simulate_sessions(root, SimulationConfig(seed=3, route="tiny", plot=False), route="tiny", sessions=2)
+    return root / "sequences"
+
+
+def test_two_drives_through_one_city_end_to_end(two_drives, weights, tmp_path):
+    """The second drive runs on its own until it reaches the first one's streets, is placed in the
+    first run's frame there by true cross-session loops only, and its poses are then in that frame."""
+    first, second = tmp_path / "first", tmp_path / "second"
+    drives = ((two_drives / "00", first, []), (two_drives / "00_s2", second, ["--prior", str(first)]))
+    for seq, out, extra in drives:
+        res = _cli("run", str(seq), "--out", str(out), "--weights", str(weights), "--no-map", *extra,
+                   timeout=900)  # fmt: skip
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    sessions = json.loads((second / "metrics.json").read_text())["sessions"]
+    assert sessions["placed"] is not None, sessions
+    assert sessions["placed"]["distance_m"] > 100.0  # not before the mapped part: it starts 130 m away
+    assert sessions["loops"]["accepted"] >= 2 and sessions["loops"]["false"] == 0
+    assert sessions["ate_in_prior_frame_m"] is not None and sessions["ate_in_prior_frame_m"] < 1.0
