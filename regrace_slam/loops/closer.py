@@ -60,6 +60,7 @@ class LoopCloser:
         if priors:
             self.sessions = SessionLinker(priors, self.detector.cfg, self.registration_cfg, self.graph.cfg)
         self._descriptors: dict[int, tuple[float, SubmapDescriptor]] = {}
+        self._latest = -np.inf  # the latest submap time stepped
         self.loops: list[LoopRecord] = []
         self.seconds = StageSeconds()  # rerank, registration, backend
         self._objects: dict[int, SubmapObjects] = {}
@@ -75,7 +76,13 @@ class LoopCloser:
         descriptor: SubmapDescriptor | None,
         true_pose: np.ndarray | None = None,
     ) -> LoopEvents:
-        """Add the submap to the graph, look for a revisit, register and add it, update iSAM2."""
+        """Add the submap to the graph, look for a revisit, register and add it, update iSAM2.
+
+        A submap's time is its middle scan's, and windows of different lengths (the car slowing or
+        speeding up) can close with a middle scan later than the next window's: the time exclusion
+        takes the latest time seen so far."""
+        timestamp = max(float(timestamp), self._latest)
+        self._latest = timestamp
         if true_pose is not None:
             self._true_poses[submap_id] = np.asarray(true_pose, dtype=np.float64)
         with self.seconds.timed("backend"):

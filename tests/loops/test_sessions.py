@@ -110,3 +110,14 @@ def test_a_map_without_submaps_reads_back_empty_and_places_nothing(tmp_path):
     rng = np.random.default_rng(1)
     second = drive(make_world(rng), SECOND[:3], rng, priors=[prior])
     assert second.sessions.placed_at is None and second.session_loops == []
+
+
+def test_a_submap_older_than_the_one_before_it_is_stepped_at_the_latest_time():
+    """Windows of different lengths can close with middle scans out of time order."""
+    rng = np.random.default_rng(2)
+    world = make_world(rng)
+    closer = LoopCloser(LOOPS)
+    for k, t in enumerate([0.0, 10.6, 10.4, 11.0]):
+        objects, descriptor = observe(world, FIRST[k], rng, k)
+        closer.step(k, FIRST[k], t, objects, descriptor)
+    assert list(closer.detector.database.timestamps) == [0.0, 10.6, 10.6, 11.0]
