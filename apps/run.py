@@ -41,6 +41,11 @@ def _progress() -> Progress:
     return progress_bar(console, "rate", "info")
 
 
+def fmt(v, spec: str = ".3f") -> str:
+    """A metric for the tables, ``n/a`` where it could not be computed."""
+    return "n/a" if v is None else format(v, spec)
+
+
 def metrics_table(metrics: dict) -> Table:
     table = Table(
         title=f"sequence {metrics['sequence']}: {metrics['scans']} scans, {metrics['submaps']} submaps"
@@ -51,9 +56,6 @@ def metrics_table(metrics: dict) -> Table:
 
     def row(label: str, *cells: str) -> None:
         table.add_row(escape(label), *cells)  # labels hold [units], which rich would take as markup
-
-    def fmt(v, spec=".3f"):
-        return "n/a" if v is None else format(v, spec)
 
     for key, label in (
         ("ate_rmse_m", "ATE RMSE [m]"),
@@ -164,9 +166,6 @@ def _check_priors(priors: list[Path], out: Path) -> None:
 
 def sessions_line(sessions: dict) -> str:
     loops = sessions["loops"]
-
-    def fmt(v, spec=".3f"):
-        return "n/a" if v is None else format(v, spec)
 
     counts = f"{loops['accepted']} / {fmt(loops['true'], 'd')} / {fmt(loops['false'], 'd')}"
     priors = ", ".join(sessions["priors"])
