@@ -189,6 +189,7 @@ def build_sessions(
             traj = traj.truncated(max_scans)
         traffic = oncoming_traffic(traj, 3.8, preset.traffic_per_km, drive_rng) if cfg.traffic else None
         drives.append((traj, traffic))
+        world.sessions[k - 1] = world.sessions[k - 1].clear_of(traj.scan_poses()[:, :2, 3])
     first = drives[0][0].scan_poses()
     out = []
     for k, (name, (traj, traffic)) in enumerate(zip(names, drives, strict=True), start=1):

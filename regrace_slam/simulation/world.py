@@ -8,9 +8,10 @@ trees and parked cars that fix the motion along the road (DESIGN.md section 8)."
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from regrace_slam.simulation.layout import (
     PARKING,
@@ -28,6 +29,7 @@ from regrace_slam.simulation.mesh import GROUND_FROM_LAYOUT, Mesh, MeshBuilder, 
 CAR, TRUCK, BUILDING, FENCE, VEGETATION, TRUNK, POLE, SIGN, PERSON, MOVING_CAR = (
     10, 18, 50, 51, 70, 71, 80, 81, 30, 252,
 )
+EGO_HALF_WIDTH_M = 1.0  # half the recording car's width (0.9 m) and a hand's breadth
 
 
 @dataclass
@@ -92,6 +94,38 @@ class Movables:
         b.add_prisms(self.person_base, self.person_shape[:, 0], self.person_shape[:, 1], PERSON,
                      self.person_instance, self.person_shape[:, 2], sides=8)
         return b.build() if b.n_chunks else None
+
+    def footprints(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each vehicle's length and width on the ground (a truck's body is 2.45 m wide)."""
+        width = np.where(self.truck, 2.45, self.size[:, 1])
+        return self.size[:, 0], width
+
+    def clear_of(self, path_xy: np.ndarray, half_width: float = EGO_HALF_WIDTH_M) -> Movables:
+        """These movables without the vehicles that a car of ``half_width`` driving along
+        ``path_xy`` (N, 2) would pass through. A later session's parked vehicles take slots drawn
+        without its route in view, and one standing where its lane cuts a corner would put the
+        sensor inside a truck (a scan of a few thousand returns from its walls, and lost odometry)."""
+        if not len(self.base):
+            return self
+        dense, _ = resample_polyline(np.asarray(path_xy, dtype=np.float64)[:, :2], 0.25)
+        length, width = self.footprints()
+        reach = np.hypot(length, width) / 2 + half_width
+        near = cKDTree(dense).query_ball_point(self.base[:, :2], reach)
+        owner = np.repeat(np.arange(len(near)), [len(n) for n in near])
+        points = dense[np.concatenate([np.asarray(n, dtype=np.int64) for n in near])]
+        d = points - self.base[owner, :2]
+        c, s = np.cos(self.yaw[owner]), np.sin(self.yaw[owner])
+        along, across = np.abs(c * d[:, 0] + s * d[:, 1]), np.abs(-s * d[:, 0] + c * d[:, 1])
+        hit = (along < length[owner] / 2 + half_width) & (across < width[owner] / 2 + half_width)
+        blocked = np.zeros(len(self.base), dtype=bool)
+        blocked[owner[hit]] = True
+        if not blocked.any():
+            return self
+        keep = ~blocked
+        changes = {**self.changes, "off_the_route": int(blocked.sum())}
+        return replace(self, base=self.base[keep], yaw=self.yaw[keep], truck=self.truck[keep],
+                       size=self.size[keep], reflectivity=self.reflectivity[keep],
+                       instance=self.instance[keep], changes=changes)
 
     def counts(self) -> dict[str, int]:
         return {"car": int((~self.truck).sum()), "truck": int(self.truck.sum()),

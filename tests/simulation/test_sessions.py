@@ -28,7 +28,7 @@ from regrace_slam.simulation.generate import (
 )
 from regrace_slam.simulation.routes import PRESETS
 from regrace_slam.simulation.sensor import LidarSimulator
-from regrace_slam.simulation.world import BUILDING, CAR, FENCE, PERSON, POLE, TRUCK, TRUNK
+from regrace_slam.simulation.world import BUILDING, CAR, FENCE, PERSON, POLE, TRUCK, TRUNK, Movables
 
 REPO = Path(__file__).resolve().parents[2]
 STATIC = (BUILDING, POLE, TRUNK, FENCE)
@@ -67,8 +67,11 @@ def test_sessions_share_the_static_city_and_not_its_parked_cars(tiny_sessions):
     where = {int(i): b for i, b in zip(first.instance, first.base, strict=True)}
     same = [np.allclose(where[int(i)], b) for i, b in zip(later.instance, later.base, strict=True)
             if int(i) in where]
-    assert sum(same) == changes["kept"] and len(same) - sum(same) == changes["moved"]
-    assert len(set(later.instance.tolist()) - set(first.instance.tolist())) == changes["added"]
+    new = len(set(later.instance.tolist()) - set(first.instance.tolist()))
+    # Vehicles that would stand in the second drive's way are taken out (counted apart).
+    missing = (changes["kept"] - sum(same), changes["moved"] - (len(same) - sum(same)),
+               changes["added"] - new)
+    assert min(missing) >= 0 and sum(missing) == changes.get("off_the_route", 0)
     # Pedestrians are all new.
     assert not set(later.person_instance.tolist()) & set(first.person_instance.tolist())
     assert not set(later.person_instance.tolist()) & set(first.instance.tolist())
@@ -196,3 +199,32 @@ def test_cli_writes_both_sessions_in_the_first_sessions_frame(tiny_sessions, tmp
         assert _sequence_bytes(root) == _sequence_bytes(result.root)
     scan = "velodyne/000000.bin"
     assert _sequence_bytes(roots[0])[scan] != _sequence_bytes(roots[1])[scan]
+
+
+def test_a_parked_vehicle_in_a_drives_way_is_taken_out_of_its_session():
+    # One truck straddles the path, one car parks beside it: only the truck goes.
+    path = np.c_[np.linspace(0.0, 40.0, 81), np.zeros(81)]
+    movables = Movables(
+        base=np.array([[20.0, 0.8, 0.0], [10.0, 3.0, 0.0]]), yaw=np.array([0.0, 0.0]),
+        truck=np.array([True, False]), size=np.array([[8.0, 3.0, 0.0], [4.5, 1.8, 0.75]]),
+        reflectivity=np.array([0.3, 0.3]), instance=np.array([7, 8]), person_base=np.zeros((0, 3)),
+        person_shape=np.zeros((0, 3)), person_instance=np.zeros(0, dtype=np.int64))
+    cleared = movables.clear_of(path)
+    assert cleared.instance.tolist() == [8] and cleared.changes == {"off_the_route": 1}
+    assert movables.clear_of(path[:, ::-1] + 50.0) is movables  # nothing in the way: the same movables
+
+
+def test_no_session_drives_through_a_parked_vehicle():
+    # Town, seed 3: a truck moved to a free slot stood where the second drive's lane cuts a corner,
+    # and two of its scans were a few thousand returns from the truck's walls.
+    world, sessions, _ = build_sessions(SimulationConfig(seed=3), route="town", sessions=2)
+    assert 1150 not in world.sessions[1].instance and world.sessions[1].changes["off_the_route"] >= 1
+    for session in sessions:
+        movables = world.sessions[session.index - 1]
+        ego = session.trajectory.scan_poses()[:, :3, 3]
+        length, width = movables.footprints()
+        d = ego[None, :, :2] - movables.base[:, None, :2]
+        c, s = np.cos(movables.yaw)[:, None], np.sin(movables.yaw)[:, None]
+        inside = (np.abs(c * d[..., 0] + s * d[..., 1]) < length[:, None] / 2 + 0.9) & (
+            np.abs(-s * d[..., 0] + c * d[..., 1]) < width[:, None] / 2 + 0.9)
+        assert not inside.any(), f"{session.name}: scans {np.flatnonzero(inside.any(0))[:5]} in a vehicle"
