@@ -104,8 +104,8 @@ def run_slam(
     loader: LoaderOptions | None = None,
     priors: list[Path] | None = None,
 ) -> dict:
+    from regrace_slam.config import uses_labels
     from regrace_slam.io.folder import open_sequence
-    from regrace_slam.objects.extractor import uses_labels
     from regrace_slam.outputs import run_to_folder
 
     output_folder(out)
@@ -175,7 +175,9 @@ def sessions_line(sessions: dict) -> str:
     return (
         f"priors {priors}: relocalized at scan {placed['scan']} ({placed['distance_m']:.0f} m driven); "
         f"cross-session loops accepted / true / false {counts}; "
-        f"ATE in the prior map's frame {fmt(sessions['ate_in_prior_frame_m'])} m"
+        f"ATE in the prior's frame {fmt(sessions['ate_in_prior_frame_m'])} m, in the prior map "
+        f"{fmt(sessions.get('ate_in_prior_map_m'))} m "
+        f"({fmt(sessions.get('ate_in_prior_map_from_placement_m'))} m from placement on)"
     )
 
 

@@ -1,10 +1,12 @@
 """Object extraction timings: milliseconds per submap, by stage, with the alternatives measured.
 
-    nice .venv/bin/python benchmarks/bench_objects.py [--repeats 3]
+    nice .venv/bin/python benchmarks/bench_objects.py [--repeats 3] [--sim SIM/sequences/00]
 
 Cases: a generated labelled 20 m submap of about 400k voxels (semantic mode); six consecutive real
 KITTI 00 scans (000000-000005) fused with their ground-truth poses into one submap (label-free mode,
-needs ../shared/data); one real scan (label-free, the loop detector's single-scan use). Wall time
+needs ../shared/data); one real scan (label-free, the loop detector's single-scan use); with
+``--sim``, a simulated sequence's first 20 m submap (its scans fused with the true poses) in both
+modes. Wall time
 and process CPU time are both printed: on a shared machine wall time includes waiting for a core.
 """
 
@@ -20,7 +22,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from regrace_slam.config import ObjectConfig  # noqa: E402
+from regrace_slam.config import ObjectConfig, SubmapConfig  # noqa: E402
 from regrace_slam.objects.assemble import objects_from_clusters  # noqa: E402
 from regrace_slam.objects.clustering import cluster_points  # noqa: E402
 from regrace_slam.objects.extractor import extract_objects  # noqa: E402
@@ -146,12 +148,47 @@ def compare_fps(repeats: int) -> None:
         row(f"FPS 1024 of {n}, fpsample vanilla", w3, c3, f"x{w3 / w1:.1f} wall")
 
 
+def simulated_street_submap(seq_dir: Path, cfg: SubmapConfig):
+    """The first 20 m window of a simulated sequence, fused with its ground-truth poses (deskewed)."""
+    from regrace_slam.io.kitti import KittiSequence
+    from regrace_slam.submaps import submap_from_frames
+
+    seq = KittiSequence(seq_dir)
+    poses = seq.gt_poses
+    travel = np.linalg.norm(poses[:, :3, 3] - poses[0, :3, 3], axis=1)
+    n = int(np.searchsorted(travel, cfg.window_m)) + 1
+    return submap_from_frames([seq.frame(i) for i in range(n)], poses[:n], cfg.voxel_m, deskew=True), n
+
+
+def both_modes(submap, cfg: ObjectConfig, r: int) -> None:
+    """The same submap's objects from its labels and label-free, each with its parts."""
+    objs, wall, cpu = timed(lambda: extract_objects(submap, cfg), r)
+    row(f"labelled: extract_objects ({len(submap.points)} voxels)", wall, cpu, f"{len(objs)} objects")
+    objs, wall, cpu = timed(lambda: extract_objects_labelfree(submap.points, cfg), r)
+    row("label-free: extract_objects_labelfree", wall, cpu, f"{len(objs)} objects")
+    ground, wall, cpu = timed(lambda: ground_mask(submap.points, cfg), r)
+    row("  of which ground removal", wall, cpu, f"{ground.mean():.0%} ground")
+    rest = submap.points[~ground]
+    cluster, wall, cpu = timed(lambda: cluster_points(rest, cfg.labelfree_eps_m, cfg.min_samples), r)
+    row("  of which clustering", wall, cpu, f"{len(rest)} voxels")
+    min_voxels = cfg.labelfree_min_voxels
+    _, wall, cpu = timed(lambda: objects_from_clusters(rest, cluster, None, 0, min_voxels, cfg), r)
+    row("  of which centres, FPS and normals", wall, cpu)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sim", type=Path, default=None,
+                        help="a simulated sequence: its first 20 m submap in both modes")
     args = parser.parse_args()
     cfg = ObjectConfig()
     r = args.repeats
+
+    if args.sim is not None:
+        submap, n = simulated_street_submap(args.sim, SubmapConfig())
+        print(f"Both modes, simulated street ({args.sim}, scans 0-{n - 1} fused)")
+        both_modes(submap, cfg, r)
 
     print("Semantic mode, generated labelled submap")
     submap = synthetic_submap()

@@ -10,8 +10,8 @@ lane, about 3.5 m over, and a SLAM run's submaps are 5-15 m apart, so a 3 m radi
 street driven both ways). Recall@1 at each ``--radius``: of the new submaps with a prior submap
 that near, the share whose best-ranked cross-session candidate (the loop detector over the prior's
 loop database, without time exclusion, threshold aside) is that near; precision: of the candidates
-that pass the revisit threshold, the share that near. ATE after placing: the new drive's scans from
-the one where it was placed on, in the prior's frame, unaligned.
+that pass the cross-session revisit threshold, the share that near. ATE after placing: the new
+drive's scans from the one where it was placed on, in the prior's frame, unaligned.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def main() -> None:
     if prior.true_poses is None or new.true_poses is None:
         sys.exit("both runs need ground truth")
     cfg = load_config(args.new / "config.yaml")
-    detector = LoopDetector(cfg.loops, time_exclusion=False)
+    detector = LoopDetector(cfg.loops.across_sessions(), time_exclusion=False)
     for i, sid in enumerate(prior.submap_ids):
         descriptor = SubmapDescriptor(int(sid), prior.descriptors[i], prior.features[i])
         detector.add(descriptor, prior.objects[i], 0.0)
@@ -102,6 +102,11 @@ def main() -> None:
         after = ate_rmse(slam[placed["scan"] :], truth[placed["scan"] :], align=False)
         print(f"ATE after placing (scans {placed['scan']}-{info['scans'] - 1}), unaligned: {after:.3f} m, "
               f"{after / prior_ate:.2f}x the prior's aligned SLAM ATE")
+    if sessions.get("ate_in_prior_map_m") is not None:
+        whole, after = sessions["ate_in_prior_map_m"], sessions["ate_in_prior_map_from_placement_m"]
+        print(f"ATE in the prior map (its submaps aligned to their truth once), unaligned: whole drive "
+              f"{whole:.3f} m ({whole / prior_ate:.2f}x the prior's aligned SLAM ATE), from placement "
+              f"{after:.3f} m ({after / prior_ate:.2f}x)")
     if prior_ate > 0:
         print(f"ratio new unaligned / prior aligned: {new_unaligned / prior_ate:.2f}x; "
               f"/ prior unaligned: {new_unaligned / max(prior_unaligned, 1e-9):.2f}x")

@@ -165,6 +165,8 @@ class TrainingConfig(Section):
 
 # Default revisit thresholds on the consistency score, per matching (LoopConfig.threshold = None).
 REVISIT_THRESHOLD = {"mutual": 5.0, "nearest": 40.0}
+# The same across sessions (LoopConfig.session_threshold = None): see its description.
+SESSION_THRESHOLD = {"mutual": 5.0, "nearest": 20.0}
 # What ``loops.method: paper`` fixes: the REGRACE paper's loop stage (and its reference code's).
 PAPER_LOOPS = {"matching": "mutual", "object_features": "riconv", "nearest_within": 1.0}
 
@@ -212,6 +214,15 @@ class LoopConfig(Section):
         "model places nearest wins; 1: the highest score alone (the reference's rule)",
     )
     seed: int = Field(0, ge=0)
+    session_threshold: float | None = Field(
+        None,
+        ge=0,
+        description="multi-session: a cross-session revisit if its consistency score exceeds this; "
+        "None: the matching's own (nearest 20, mutual 5). A later drive meets other parked vehicles "
+        "and often keeps the other lane, so its true revisits score lower than in-session ones, and "
+        "what it accepts must also agree (session_agreeing) before it moves the session "
+        "(docs/multi-session.md has the scores measured)",
+    )
     session_agreeing: int = Field(
         2, ge=1,
         description="multi-session: cross-session loops that must agree with each other (through the "
@@ -235,6 +246,12 @@ class LoopConfig(Section):
         if self.threshold is not None:
             return self.threshold
         return REVISIT_THRESHOLD[self.matching]
+
+    def across_sessions(self) -> LoopConfig:
+        """These settings with the cross-session revisit threshold as the revisit threshold."""
+        threshold = self.session_threshold
+        return self.model_copy(update={"threshold": SESSION_THRESHOLD[self.matching] if threshold is None
+                                       else threshold})
 
 
 class RegistrationConfig(Section):
@@ -520,6 +537,12 @@ def resolve_deskew(cfg: Config, motion_compensated: bool | None) -> Config:
         for name, section in sections.items()
     }
     return cfg.model_copy(update=decided)
+
+
+def uses_labels(sequence, cfg: InputConfig) -> bool:
+    """Whether a sequence's objects come from its labels: it has them and ``input.labels`` is not
+    "none". The one rule for SLAM, evaluation and training."""
+    return bool(getattr(sequence, "has_labels", False)) and cfg.labels != "none"
 
 
 def dump_config(cfg: Config, comments: bool = True) -> str:

@@ -53,6 +53,7 @@ class FrontendResult:
     # (N,) every scan's time, as read: a recording's are its message stamps, which the process that
     # writes the outputs would otherwise have to read again (``DataloaderSequence.times``)
     times: np.ndarray | None = None
+    first_pose_at: float | None = None  # time.time() when the first scan's pose was known
 
 
 class FrontendError(RuntimeError):
@@ -107,7 +108,8 @@ def _reader_main(
 
 
 def _frontend_main(
-    cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, scans_done, parent: int = 0
+    cfg: Config, n: int, cached_poses, cache_spec, in_q, out_q, scans_done, parent: int = 0,
+    first_pose_at=None,
 ) -> None:
     """Body of the front-end process: prepared scans come from the reader through ``in_q`` in order,
     every pose and closed window goes through ``out_q`` in order."""
@@ -133,6 +135,8 @@ def _frontend_main(
                 closed, keep_from = tracker.step(i, pose[:3, 3])
                 seconds["odometry"] += read_seconds + time.perf_counter() - t0
                 out_q.put(("scan", (i, pose, closed, keep_from)))
+                if i == 0 and first_pose_at is not None:
+                    first_pose_at.value = time.time()
                 scans_done.value = i + 1
             poses = odometry.finish()
             out_q.put(("scan", (-1, None, tracker.finish(), None)))
@@ -181,6 +185,7 @@ class Frontend:
         self._times: list[float] = []
         self._buffer_seconds = 0.0
         self._scans_done = ctx.Value("q", 0)
+        self._first_pose_at = ctx.Value("d", 0.0)
         self._reader = ctx.Process(
             target=_reader_main,
             args=(cfg, sequence, n, scans, self._fusion_out, cached_poses.shape[0] < n, os.getpid()),
@@ -189,7 +194,8 @@ class Frontend:
         )
         odometry = ctx.Process(
             target=_frontend_main,
-            args=(cfg, n, cached_poses, cache_spec, scans, self._queue, self._scans_done, os.getpid()),
+            args=(cfg, n, cached_poses, cache_spec, scans, self._queue, self._scans_done, os.getpid(),
+                  self._first_pose_at),
             name="regrace-frontend",
             daemon=True,
         )
@@ -200,6 +206,15 @@ class Frontend:
     @property
     def scans_done(self) -> int:
         return int(self._scans_done.value)
+
+    def wait_first_pose(self, limit_s: float = 60.0) -> None:
+        """Until the first scan's pose is known, a process has ended (``submaps`` then says why),
+        the run was stopped or ``limit_s`` has passed. Whatever runs beside the front-end waits here
+        rather than take the cores from the first registration."""
+        deadline = time.monotonic() + limit_s
+        while (self._scans_done.value == 0 and not self._stop.is_set() and time.monotonic() < deadline
+               and all(process.is_alive() for process in self._processes)):
+            time.sleep(0.005)
 
     def __enter__(self) -> Frontend:
         self._reader.start()
@@ -243,6 +258,7 @@ class Frontend:
             elif kind == "done":
                 payload.seconds["submap"] = self._buffer_seconds
                 payload.times = np.asarray(self._times, dtype=np.float64)
+                payload.first_pose_at = self._first_pose_at.value or None
                 self.result = payload
                 return
             else:
@@ -311,6 +327,9 @@ class InlineFrontend:
     def scans_done(self) -> int:
         return self._scans_done
 
+    def wait_first_pose(self, limit_s: float = 60.0) -> None:
+        """Nothing to wait for: the first pose comes when the windows are asked for."""
+
     def __enter__(self) -> InlineFrontend:
         return self
 
@@ -321,6 +340,7 @@ class InlineFrontend:
         """The closed windows in order."""
         seconds = {"odometry": 0.0, "submap": 0.0}
         times = np.zeros(self._n)
+        first_pose_at = None
         for i in range(self._n):
             if self._stop.is_set():
                 raise KeyboardInterrupt
@@ -329,6 +349,7 @@ class InlineFrontend:
             times[i] = frame.timestamp
             pose = self._odometry.step(i, self._odometry.prepare(frame))
             closed, keep_from = self._tracker.step(i, pose[:3, 3])
+            first_pose_at = first_pose_at or time.time()
             t1 = time.perf_counter()
             pending = self._store.receive(i, _for_fusion(frame), pose, closed, keep_from)
             seconds["odometry"] += t1 - t0
@@ -337,4 +358,4 @@ class InlineFrontend:
             yield from pending
         poses = self._odometry.finish()
         yield from self._store.receive(-1, None, None, self._tracker.finish(), None)
-        self.result = FrontendResult(poses, seconds, times)
+        self.result = FrontendResult(poses, seconds, times, first_pose_at)

@@ -67,6 +67,8 @@ def run_metrics(result: SlamResult) -> dict:
         **({"sessions": session_metrics(result)} if result.priors else {}),
         "timing_ms": {k: round(float(v), 3) for k, v in result.timing_ms.items()},
         "wall_s": round(float(result.wall_s), 3),
+        # from the process's start to the first scan's pose: the command's start-up
+        "first_pose_s": None if result.first_pose_s is None else round(float(result.first_pose_s), 3),
         "peak_rss_mb": round(peak_rss_mb(), 1),
     }
 
@@ -83,9 +85,11 @@ def session_metrics(result: SlamResult) -> dict:
         scan = next(s.anchor_scan for s in result.submaps if s.id == result.placed_at)
         placed = {"submap": int(result.placed_at), "scan": int(scan),
                   "distance_m": round(float(path_distances(result.odometry)[scan]), 3)}  # fmt: skip
-    ate = None
+    ate = in_map = None
     if placed is not None and result.ground_truth is not None:
         ate = float(ate_rmse(result.slam, result.ground_truth, align=False))
+        if known:
+            in_map = _ate_in_map(result, placed["scan"])
     return {
         "priors": [p.name for p in result.priors],
         "placed": placed,
@@ -96,7 +100,25 @@ def session_metrics(result: SlamResult) -> dict:
             "false": sum(lp.is_true is False for lp in accepted) if known else None,
         },
         "ate_in_prior_frame_m": ate if ate is None or np.isfinite(ate) else None,
+        # the same in the prior map as it stands (its submaps aligned to their truth once): a prior's
+        # own drift moves its frame off the truth's, and relocalizing in it can only inherit that
+        "ate_in_prior_map_m": None if in_map is None else in_map[0],
+        "ate_in_prior_map_from_placement_m": None if in_map is None else in_map[1],
     }
+
+
+def _ate_in_map(result: SlamResult, placed_scan: int) -> tuple[float, float] | None:
+    """(whole drive, from the scan where it was placed on) ATE of the session in the priors' map,
+    the truth carried into the map's frame by the rigid alignment of the priors' submap poses to
+    their true poses; no alignment of the session itself."""
+    from regrace_slam.evaluation.trajectory import align_poses, ate_errors, umeyama_align
+
+    poses = np.concatenate([p.poses for p in result.priors])
+    truth = np.concatenate([p.true_poses for p in result.priors])
+    rotation, translation = umeyama_align(truth[:, :3, 3], poses[:, :3, 3])  # truth -> map
+    err = ate_errors(result.slam, align_poses(result.ground_truth, rotation, translation), align=False)
+    whole, after = float(np.sqrt(np.mean(err**2))), float(np.sqrt(np.mean(err[placed_scan:] ** 2)))
+    return (whole, after) if np.isfinite(whole) and np.isfinite(after) else None
 
 
 def write_trajectories(out: Path, stem: str, times: np.ndarray, poses: np.ndarray, calib: np.ndarray | None):

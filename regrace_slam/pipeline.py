@@ -15,31 +15,35 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from regrace_slam.backend import PoseGraph, interpolate_scan_poses
-from regrace_slam.config import Config, resolve_deskew
+from regrace_slam.config import Config, resolve_deskew, uses_labels
 from regrace_slam.errors import InputError
 from regrace_slam.frontend import BACKGROUND_NICE, Frontend, InlineFrontend
 from regrace_slam.geometry import snap_pose
-from regrace_slam.loops.closer import LoopCloser, LoopRecord
 from regrace_slam.loops.loop_map import LoopMap, map_settings, read_loop_map
-from regrace_slam.model.describe import Describer
+from regrace_slam.loops.record import LoopRecord
 from regrace_slam.model.types import SubmapDescriptor
-from regrace_slam.model.weights import load_model
-from regrace_slam.objects.extractor import submap_objects, uses_labels
 from regrace_slam.objects.types import SubmapObjects
 from regrace_slam.odometry import OdometryCache, odometry_fingerprint
 from regrace_slam.runtime import (
     StageSeconds,
     limited_threads,
     lower_thread_priority,
+    process_started_at,
     reuse_freed_memory,
     run_in_thread,
 )
 from regrace_slam.submap_cache import SubmapCache, submap_fingerprint
 from regrace_slam.submaps import PendingSubmap
+
+if TYPE_CHECKING:
+    from regrace_slam.backend import PoseGraph
+    from regrace_slam.loops.closer import LoopCloser
+    from regrace_slam.model.describe import Describer
+    from regrace_slam.model.weights import TrainedModel
 
 __all__ = ["LoopRecord", "SlamPipeline", "SlamResult", "SubmapRecord", "scan_poses_from_submaps"]
 
@@ -73,6 +77,7 @@ class SlamResult:
     priors: list[LoopMap] = field(default_factory=list)  # the maps it was run against
     session_loops: list[LoopRecord] = field(default_factory=list)  # cross-session candidates
     placed_at: int | None = None  # the submap at which it was placed in the priors' frame
+    first_pose_s: float | None = None  # from the process's start to the first scan's pose
 
 
 class SlamPipeline:
@@ -101,8 +106,27 @@ class SlamPipeline:
         self.resume = resume
         self.progress = progress
         self.on_submap = on_submap  # sees every submap's objects and descriptor (the drift sweep keeps them)
-        self.model = load_model(self.cfg.model)
-        self.describer = Describer(self.model, object_features=self.cfg.loops.object_features)
+        self._model: TrainedModel | None = None
+        self._describer: Describer | None = None
+        _check_weights(self.cfg)
+
+    @property
+    def model(self) -> TrainedModel:
+        """The network, loaded on first use: a run starts its front-end first and loads it (and
+        imports torch) while the first scans are registered."""
+        if self._model is None:
+            from regrace_slam.model.weights import load_model
+
+            self._model = load_model(self.cfg.model)
+        return self._model
+
+    @property
+    def describer(self) -> Describer:
+        if self._describer is None:
+            from regrace_slam.model.describe import Describer
+
+            self._describer = Describer(self.model, object_features=self.cfg.loops.object_features)
+        return self._describer
 
     # -- stages -------------------------------------------------------------------------------------
     def run(self, sequence, max_scans: int | None = None, odometry: np.ndarray | None = None) -> SlamResult:
@@ -111,23 +135,32 @@ class SlamPipeline:
         ``odometry`` (N, 4, 4), T_world_scan in the LiDAR frame: poses from elsewhere, used instead
         of KISS-ICP's (``io.trajectory.read_odometry`` reads and checks them from a file)."""
         reuse_freed_memory()  # before the front-end process forks, which inherits it
-        with limited_threads(1):
-            # A thread of its own: its priority drops once the front-end has started.
-            return run_in_thread(lambda stop: self._run(sequence, max_scans, odometry, stop), "regrace-loops")
+        # A thread of its own: its priority drops once the front-end has started.
+        return run_in_thread(lambda stop: self._run(sequence, max_scans, odometry, stop), "regrace-loops")
 
     def _run(self, sequence, max_scans: int | None, odometry, stop: threading.Event) -> SlamResult:
+        process_start = process_started_at()
         sequence, n, labelled, cfg = self._open(sequence, max_scans)
         start_wall, timer = time.perf_counter(), StageSeconds()
-        odo_cache, submap_cache = self._caches(cfg, sequence, n, labelled, odometry)
+        for prior in self.priors:  # a missing or unreadable map stops the run before it starts
+            read_loop_map(prior)
+        odo_cache = self._odometry_cache(cfg, sequence, n, odometry)
         cached = self._known_poses(odo_cache, odometry, n)
         gt = sequence.gt_poses[:n] if sequence.gt_poses is not None else None
-        settings = map_settings(cfg, labelled, self.model.metadata)
-        priors = [read_loop_map(p, settings) for p in self.priors]
-        closer = LoopCloser(self.cfg.loops, self.cfg.registration, self.cfg.backend, priors)
         submaps: list[SubmapRecord] = []
         cache_spec = (odo_cache.path.parent, odo_cache.fingerprint) if odo_cache is not None else None
-        with self.frontend(cfg, sequence, n, cached, cache_spec, stop) as frontend:
+        # The front-end forks before anything heavy is imported: torch, Open3D, GTSAM and the network
+        # load in this thread once the first scan is registered, while the next ones are (the first
+        # window closes some 20 m later), at the loop stages' priority.
+        with self.frontend(cfg, sequence, n, cached, cache_spec, stop) as frontend, limited_threads(1):
             lower_thread_priority(BACKGROUND_NICE)  # after the fork: the front-end keeps its priority
+            frontend.wait_first_pose()
+            from regrace_slam.loops.closer import LoopCloser
+
+            settings = map_settings(cfg, labelled, self.model.metadata)
+            priors = [read_loop_map(p, settings) for p in self.priors]
+            closer = LoopCloser(self.cfg.loops, self.cfg.registration, self.cfg.backend, priors)
+            submap_cache = self._submap_cache(cfg, odo_cache, labelled)
             for pending in frontend.submaps():
                 objects, descriptor = self._describe(pending, labelled, submap_cache, timer)
                 true_pose = gt[pending.anchor_scan] if gt is not None else None
@@ -152,6 +185,7 @@ class SlamPipeline:
             _timing_ms(timer.total, n, len(submaps), len(closer.loops)), time.perf_counter() - start_wall,
             gt, sequence.calib, closer.graph, cfg, closer.loop_map(str(sequence.name), settings), priors,
             closer.session_loops, closer.sessions.placed_at if closer.sessions is not None else None,
+            front.first_pose_at - process_start if front.first_pose_at and process_start else None,
         )  # fmt: skip
 
     # -- steps of a run -------------------------------------------------------------------------------
@@ -167,17 +201,24 @@ class SlamPipeline:
         labelled = uses_labels(sequence, self.cfg.input)
         return sequence, n, labelled, resolve_deskew(self.cfg, sequence.motion_compensated)
 
-    def _caches(self, cfg: Config, sequence, n: int, labelled: bool, odometry):
-        """The run folder's odometry and submap caches (None, None without a folder)."""
+    def _odometry_cache(self, cfg: Config, sequence, n: int, odometry) -> OdometryCache | None:
+        """The run folder's odometry cache (None without a folder); a fresh run clears the caches."""
         if self.out_dir is None:
-            return None, None
+            return None
         odo_fp = odometry_fingerprint(cfg.odometry, sequence, n, external=odometry)
         cache_dir = self.out_dir / "cache"
         if not self.resume and cache_dir.exists():
             shutil.rmtree(cache_dir)
         cache_dir.mkdir(parents=True, exist_ok=True)
-        submap_fp = submap_fingerprint(cfg, odo_fp, labelled, self.model.metadata)
-        return OdometryCache(cache_dir, odo_fp), SubmapCache(cache_dir / "submaps", submap_fp)
+        return OdometryCache(cache_dir, odo_fp)
+
+    def _submap_cache(self, cfg: Config, odo_cache: OdometryCache | None, labelled: bool
+                      ) -> SubmapCache | None:  # fmt: skip
+        """The run folder's per-submap objects and descriptors (None without a folder)."""
+        if odo_cache is None:
+            return None
+        submap_fp = submap_fingerprint(cfg, odo_cache.fingerprint, labelled, self.model.metadata)
+        return SubmapCache(odo_cache.path.parent / "submaps", submap_fp)
 
     def _known_poses(self, odo_cache: OdometryCache | None, odometry, n: int) -> np.ndarray:
         """The poses the front-end takes instead of registering: the given odometry (snapped to the
@@ -212,6 +253,8 @@ class SlamPipeline:
             hit = cache.load(pending.id)
             if hit is not None:
                 return hit
+        from regrace_slam.objects.extractor import submap_objects
+
         t0 = time.perf_counter()
         submap = pending.build()
         t1 = time.perf_counter()
@@ -228,6 +271,8 @@ def scan_poses_from_submaps(odometry: np.ndarray, submaps: list[SubmapRecord], s
     """Every scan's corrected pose from its submaps' optimised poses (``interpolate_scan_poses``).
 
     Windows of different length can share a middle scan: interpolate over distinct anchors."""
+    from regrace_slam.backend import interpolate_scan_poses
+
     anchors = np.array([s.anchor_scan for s in submaps])
     submap_odom = np.stack([s.odometry_pose for s in submaps])
     order = np.argsort(anchors, kind="stable")
@@ -246,3 +291,14 @@ def _timing_ms(total: dict[str, float], scans: int, submaps: int, loops: int) ->
         "registration_per_loop": 1e3 * total.get("registration", 0.0) / n_loops,
         "backend_per_submap": 1e3 * total.get("backend", 0.0) / m,
     }
+
+
+def _check_weights(cfg: Config) -> None:
+    """A weights file that is not there stops the run before it starts (the network itself loads
+    once the front-end is running)."""
+    from regrace_slam.model.paths import weights_path
+
+    path = weights_path(cfg.model)
+    if not path.is_file():
+        raise InputError(path, "weights file not found" if cfg.model.weights else
+                         "shipped weights not found; train with 'regrace-slam train' or set model.weights")

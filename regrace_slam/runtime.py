@@ -42,6 +42,21 @@ def reuse_freed_memory() -> bool:
     return bool(ok)
 
 
+def process_started_at() -> float | None:
+    """Wall-clock time (``time.time()``) at which this process started, to within a clock tick
+    (10 ms), or None where /proc does not tell (not Linux)."""
+    try:
+        ticks = os.sysconf("SC_CLK_TCK")
+        with open("/proc/self/stat", "rb") as f:
+            # The command name (field 2) may hold spaces: count fields after its closing bracket.
+            started = int(f.read().rsplit(b")", 1)[1].split()[19]) / ticks
+        with open("/proc/uptime", "rb") as f:
+            uptime = float(f.read().split()[0])
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+    return time.time() - (uptime - started)
+
+
 @contextlib.contextmanager
 def limited_threads(n: int = 1) -> Iterator[None]:
     """At most ``n`` threads in torch, the BLAS and Open3D, process-wide, for the block.

@@ -6,11 +6,11 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from numba import njit
 
 from regrace_slam.config import SubmapConfig
 from regrace_slam.geometry import deskew_points
 from regrace_slam.io.kitti import Frame
+from regrace_slam.jit import lazy_njit
 from regrace_slam.semantics import NUM_CLASSES, index_to_raw, one_hot, raw_to_index
 
 
@@ -124,7 +124,7 @@ def _axis_bits(xyz: np.ndarray, inv_voxel: np.float32) -> tuple[np.ndarray, np.n
     return lowest, bits
 
 
-@njit(cache=True)
+@lazy_njit(cache=True)
 def _pack_keys(xyz, classes, inv_voxel, lowest, bits, index_bits):  # pragma: no cover - compiled
     """int64 key of each point: voxel index per axis (``bits[j]`` bits each), class, then (when
     ``index_bits`` > 0) the point's own index, so that sorting the keys sorts the points."""
@@ -174,7 +174,7 @@ def _run_starts(sorted_values: np.ndarray) -> np.ndarray:
     return starts
 
 
-@njit(cache=True)
+@lazy_njit(cache=True)
 def _group_sums(key, order, xyz, weights):  # pragma: no cover - compiled
     """Per run of equal ``key`` (sorted): the key, the total weight and the weighted mean position.
 

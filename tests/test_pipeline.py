@@ -35,6 +35,7 @@ METRICS_SHAPE = {
         "backend_per_submap",
     },
     "wall_s": None,
+    "first_pose_s": None,
     "peak_rss_mb": None,
 }
 
@@ -107,8 +108,20 @@ def test_run_writes_every_output(run_dir):
     assert slam.shape == (metrics["scans"], 12)
     assert metrics["submaps"] >= 5
     assert metrics["odometry"]["ate_rmse_m"] is not None  # the simulator gives ground truth
+    assert 0 < metrics["first_pose_s"] < 120  # the command's start-up, from its process's start
     # The simulator's sweeps are raw: the run deskewed them, and config.yaml says so.
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["submaps"]["deskew"] is True
+
+
+def test_a_run_starts_its_front_end_before_loading_the_heavy_libraries():
+    # Time to the first scan: what the command imports before it forks its front-end is all the
+    # front-end waits for; torch, Open3D, scikit-learn, numba, GTSAM and faiss load after it.
+    heavy = ("torch", "open3d", "sklearn", "numba", "gtsam", "faiss", "matplotlib")
+    code = ("import sys, apps.cli, apps.run, regrace_slam.outputs, regrace_slam.pipeline, "
+            f"regrace_slam.io.folder; print(','.join(m for m in {heavy!r} if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() == "", f"imported before the front-end starts: {res.stdout.strip()}"
 
 
 def test_same_inputs_give_bit_identical_outputs(tiny, weights, tmp_path):
@@ -446,3 +459,5 @@ def test_two_drives_through_one_city_end_to_end(two_drives, weights, tmp_path):
     assert sessions["placed"]["distance_m"] > 100.0  # not before the mapped part: it starts 130 m away
     assert sessions["loops"]["accepted"] >= 2 and sessions["loops"]["false"] == 0
     assert sessions["ate_in_prior_frame_m"] is not None and sessions["ate_in_prior_frame_m"] < 1.0
+    # In the first run's map as it stands, from where it was placed on: as close as the map itself.
+    assert sessions["ate_in_prior_map_from_placement_m"] < 0.3

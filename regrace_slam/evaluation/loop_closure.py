@@ -76,7 +76,8 @@ def build_evaluation_submaps(
     """Submaps on the ground-truth poses (one per scan when ``stride_m`` is 0), with their objects
     (semantic when the sequence has labels and ``cfg.input.labels`` allows, else label-free) and
     descriptors. ``progress(n)`` is called with the number of scans read."""
-    from regrace_slam.objects.extractor import submap_objects, uses_labels
+    from regrace_slam.config import uses_labels
+    from regrace_slam.objects.extractor import submap_objects
     from regrace_slam.submaps import build_submaps
 
     root = getattr(sequence, "root", None)

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from regrace_slam.errors import InputError, InputWarning
 from regrace_slam.io.trajectory import read_kitti_poses, read_numbers
@@ -165,28 +164,21 @@ KITTI_ELEVATION_BIAS_DEG = 0.205  # KITTI's HDL-64E: its beams point higher than
 
 def correct_elevation(points: np.ndarray, degrees: float) -> np.ndarray:
     """(N, 3) float64 points with their elevation about the sensor raised by ``degrees``, range and
-    azimuth kept: the (horizontal distance, height) of each point rotated by that angle."""
+    azimuth kept: the (horizontal distance, height) of each point rotated by that angle. Plain numpy
+    (about 2 ms a KITTI scan): the reader needs it for its first scan, before a JIT could be ready."""
+    p = np.asarray(points, dtype=np.float64)
     if degrees == 0.0:
-        return np.asarray(points, dtype=np.float64)
+        return p
     c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
-    p = np.asarray(points)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    r = np.sqrt(x * x + y * y)
+    # r below a nanometre only on the vertical axis, which a spinning LiDAR never sees.
+    scale = c - z * (s / np.maximum(r, 1e-9))
     out = np.empty((p.shape[0], 3))
-    _raise_elevation(p if p.dtype in (np.float32, np.float64) else p.astype(np.float64), c, s, out)
+    np.multiply(x, scale, out=out[:, 0])
+    np.multiply(y, scale, out=out[:, 1])
+    np.add(r * s, z * c, out=out[:, 2])
     return out
-
-
-@njit(cache=True)
-def _raise_elevation(points, c, s, out):
-    """One pass over the points, each step rounded as numpy would round it (no fused operations):
-    the same bits as the array expression, in a tenth of its time, with no temporaries."""
-    for i in range(points.shape[0]):
-        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
-        r = np.sqrt(x * x + y * y)
-        # r below a nanometre only on the vertical axis, which a spinning LiDAR never sees.
-        scale = c - z * (s / max(r, 1e-9))
-        out[i, 0] = x * scale
-        out[i, 1] = y * scale
-        out[i, 2] = r * s + z * c
 
 
 def kitti_scans_compensated(seq_dir: str | Path) -> bool:

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import atomic_open
@@ -87,6 +86,8 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         line = int(np.flatnonzero(norms < 1e-6)[0]) + 1
         raise InputError(path, f"pose {line}: the orientation quaternion is zero")
     poses = np.tile(np.eye(4), (values.shape[0], 1, 1))
+    from scipy.spatial.transform import Rotation  # scipy.spatial takes most of a second to import
+
     poses[:, :3, :3] = Rotation.from_quat(values[:, 4:8]).as_matrix()
     poses[:, :3, 3] = values[:, 1:4]
     _check_positions(path, poses[:, :3, 3])
@@ -95,6 +96,8 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def write_tum_poses(path: str | Path, timestamps: np.ndarray, poses: np.ndarray) -> None:
     poses = np.asarray(poses)
+    from scipy.spatial.transform import Rotation
+
     quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x, y, z, w
     rows = np.column_stack([np.asarray(timestamps, dtype=np.float64), poses[:, :3, 3], quat])
     with atomic_open(path) as fh:

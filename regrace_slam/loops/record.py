@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from regrace_slam.backend import LoopClosure
 from regrace_slam.evaluation.trajectory import pose_errors
+
+if TYPE_CHECKING:
+    from regrace_slam.backend import LoopClosure
 
 TRUE_LOOP_M = 2.0
 TRUE_LOOP_DEG = 5.0

@@ -60,7 +60,7 @@ class SessionLinker:
         self.budget = backend.drift_budget()
         self.detectors: list[LoopDetector] = []
         for prior in priors:
-            detector = LoopDetector(loops, time_exclusion=False)
+            detector = LoopDetector(loops.across_sessions(), time_exclusion=False)
             for i, sid in enumerate(prior.submap_ids):
                 descriptor = SubmapDescriptor(int(sid), prior.descriptors[i], prior.features[i])
                 detector.add(descriptor, prior.objects[i], float(prior.timestamps[i]))

@@ -18,10 +18,10 @@ from regrace_slam.config import ModelConfig
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import atomic_path
 from regrace_slam.model.network import RegraceNet
+from regrace_slam.model.paths import DEFAULT_WEIGHTS
 
 WEIGHTS_FORMAT = "regrace-weights"
 WEIGHTS_VERSION = 1
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "data" / "regrace_weights.pt"
 
 
 @dataclass

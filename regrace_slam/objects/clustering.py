@@ -16,7 +16,6 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
-from sklearn.cluster import DBSCAN
 
 from regrace_slam.geometry import norms3
 
@@ -206,6 +205,8 @@ def _components(xyz: np.ndarray, eps: float) -> np.ndarray:
 
 
 def _dbscan(xyz: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    from sklearn.cluster import DBSCAN  # scikit-learn takes seconds to import: only where it is used
+
     return DBSCAN(eps=eps, min_samples=min_samples, n_jobs=-1).fit_predict(xyz).astype(np.int64)
 
 

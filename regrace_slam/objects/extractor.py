@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from regrace_slam.config import InputConfig, ObjectConfig
+from regrace_slam.config import ObjectConfig, uses_labels
 from regrace_slam.errors import InputError
 from regrace_slam.objects.assemble import objects_from_clusters
 from regrace_slam.objects.clustering import cluster_points
@@ -15,12 +15,6 @@ from regrace_slam.submaps import Submap
 
 # Both modes from one module: the label-free one lives in labelfree.py.
 __all__ = ["extract_objects", "extract_objects_labelfree", "submap_objects", "uses_labels"]
-
-
-def uses_labels(sequence, cfg: InputConfig) -> bool:
-    """Whether a sequence's objects come from its labels: it has them and ``input.labels`` is not
-    "none". The one rule for SLAM, evaluation and training."""
-    return bool(getattr(sequence, "has_labels", False)) and cfg.labels != "none"
 
 
 def submap_objects(submap: Submap, labelled: bool, cfg: ObjectConfig | None = None) -> SubmapObjects:

@@ -116,8 +116,9 @@ def build_sequence_cache(
     Submaps start every ``cfg.training.submap_stride_m`` metres so that neighbouring submaps (the
     positives) exist along the whole route. Sequences without labels use the label-free objects (the
     network never sees labels). ``progress(done, total)`` is called per scan."""
+    from regrace_slam.config import uses_labels
     from regrace_slam.io.kitti import KittiSequence
-    from regrace_slam.objects.extractor import submap_objects, uses_labels
+    from regrace_slam.objects.extractor import submap_objects
     from regrace_slam.submaps import build_submaps
 
     seq_dir, cache_dir = Path(seq_dir), Path(cache_dir)
