@@ -165,8 +165,8 @@ class TrainingConfig(Section):
 
 # Default revisit thresholds on the consistency score, per matching (LoopConfig.threshold = None).
 REVISIT_THRESHOLD = {"mutual": 5.0, "nearest": 40.0}
-# The same across sessions (LoopConfig.session_threshold = None): see its description.
-SESSION_THRESHOLD = {"mutual": 5.0, "nearest": 20.0}
+# Across sessions (LoopConfig.session_threshold = None), this share of the in-session threshold.
+SESSION_THRESHOLD_SHARE = 0.5
 # What ``loops.method: paper`` fixes: the REGRACE paper's loop stage (and its reference code's).
 PAPER_LOOPS = {"matching": "mutual", "object_features": "riconv", "nearest_within": 1.0}
 
@@ -218,7 +218,7 @@ class LoopConfig(Section):
         None,
         ge=0,
         description="multi-session: a cross-session revisit if its consistency score exceeds this; "
-        "None: the matching's own (nearest 20, mutual 5). A later drive meets other parked vehicles "
+        "None: half the in-session threshold (nearest: 20). A later drive meets other parked vehicles "
         "and often keeps the other lane, so its true revisits score lower than in-session ones, and "
         "what it accepts must also agree (session_agreeing) before it moves the session "
         "(docs/multi-session.md has the scores measured)",
@@ -250,8 +250,9 @@ class LoopConfig(Section):
     def across_sessions(self) -> LoopConfig:
         """These settings with the cross-session revisit threshold as the revisit threshold."""
         threshold = self.session_threshold
-        return self.model_copy(update={"threshold": SESSION_THRESHOLD[self.matching] if threshold is None
-                                       else threshold})
+        if threshold is None:
+            threshold = SESSION_THRESHOLD_SHARE * self.revisit_threshold
+        return self.model_copy(update={"threshold": threshold})
 
 
 class RegistrationConfig(Section):

@@ -121,3 +121,15 @@ def test_a_submap_older_than_the_one_before_it_is_stepped_at_the_latest_time():
         objects, descriptor = observe(world, FIRST[k], rng, k)
         closer.step(k, FIRST[k], t, objects, descriptor)
     assert list(closer.detector.database.timestamps) == [0.0, 10.6, 10.6, 11.0]
+
+
+def test_cross_session_revisits_are_judged_against_the_session_threshold(first_map):
+    # A later drive meets other parked vehicles: its revisits score lower, so a prior's detector
+    # takes half the in-session threshold unless one is set.
+    _, folder = first_map
+    prior = read_loop_map(folder)
+    assert LoopConfig().across_sessions().revisit_threshold == 20.0
+    for cfg, expected in ((LOOPS, 5.0), (LoopConfig(threshold=10.0, session_threshold=8.0), 8.0)):
+        closer = LoopCloser(cfg, priors=[prior])
+        assert [d.cfg.revisit_threshold for d in closer.sessions.detectors] == [expected]
+        assert closer.detector.cfg.revisit_threshold == cfg.revisit_threshold  # in-session unchanged
