@@ -26,7 +26,6 @@ def lazy_njit(**options) -> Callable[[Callable], Callable]:
                 compiled = njit(**options)(fn)
             return compiled(*args)
 
-        call.py_func = fn  # as numba's dispatchers have it: the plain Python function
         return call
 
     return wrap

@@ -23,7 +23,7 @@ from regrace_slam.config import Config, resolve_deskew, uses_labels
 from regrace_slam.errors import InputError
 from regrace_slam.frontend import BACKGROUND_NICE, Frontend, InlineFrontend
 from regrace_slam.geometry import snap_pose
-from regrace_slam.loops.loop_map import LoopMap, map_settings, read_loop_map
+from regrace_slam.loops.loop_map import LoopMap, check_map_settings, map_settings, read_loop_map
 from regrace_slam.loops.record import LoopRecord
 from regrace_slam.model.types import SubmapDescriptor
 from regrace_slam.objects.types import SubmapObjects
@@ -142,8 +142,7 @@ class SlamPipeline:
         process_start = process_started_at()
         sequence, n, labelled, cfg = self._open(sequence, max_scans)
         start_wall, timer = time.perf_counter(), StageSeconds()
-        for prior in self.priors:  # a missing or unreadable map stops the run before it starts
-            read_loop_map(prior)
+        priors = [read_loop_map(p) for p in self.priors]  # a bad map stops the run before it starts
         odo_cache = self._odometry_cache(cfg, sequence, n, odometry)
         cached = self._known_poses(odo_cache, odometry, n)
         gt = sequence.gt_poses[:n] if sequence.gt_poses is not None else None
@@ -158,7 +157,8 @@ class SlamPipeline:
             from regrace_slam.loops.closer import LoopCloser
 
             settings = map_settings(cfg, labelled, self.model.metadata)
-            priors = [read_loop_map(p, settings) for p in self.priors]
+            for prior in priors:
+                check_map_settings(prior, settings)
             closer = LoopCloser(self.cfg.loops, self.cfg.registration, self.cfg.backend, priors)
             submap_cache = self._submap_cache(cfg, odo_cache, labelled)
             for pending in frontend.submaps():
@@ -296,9 +296,6 @@ def _timing_ms(total: dict[str, float], scans: int, submaps: int, loops: int) ->
 def _check_weights(cfg: Config) -> None:
     """A weights file that is not there stops the run before it starts (the network itself loads
     once the front-end is running)."""
-    from regrace_slam.model.paths import weights_path
+    from regrace_slam.model.paths import check_weights_file, weights_path
 
-    path = weights_path(cfg.model)
-    if not path.is_file():
-        raise InputError(path, "weights file not found" if cfg.model.weights else
-                         "shipped weights not found; train with 'regrace-slam train' or set model.weights")
+    check_weights_file(weights_path(cfg.model), shipped=not cfg.model.weights)

@@ -110,9 +110,9 @@ def _sequence_signature(seq_dir: Path) -> dict:
 def task_key(kind: str, seq_dir: Path, cfg: Config, options: BenchmarkOptions) -> str:
     """Changes whenever the sequence, the configuration, the weights or an option of the task does."""
     from regrace_slam.io.store import fingerprint
-    from regrace_slam.model.weights import DEFAULT_WEIGHTS
+    from regrace_slam.model.paths import weights_path
 
-    weights = Path(cfg.model.weights) if cfg.model.weights else DEFAULT_WEIGHTS
+    weights = weights_path(cfg.model)
     payload = {
         "format_version": FORMAT_VERSION,
         "kind": kind,

@@ -122,15 +122,23 @@ def read_loop_map(run_dir: str | Path, settings: dict | None = None) -> LoopMap:
     missing = [name for name in _REQUIRED if name not in data]
     if missing:
         raise InputError(path, f"damaged map file: no {', '.join(missing)}")
-    stored = json.loads(str(data["settings"]))
-    if settings is not None and stored != settings:
+    loop_map = _from_arrays(path, run_dir, json.loads(str(data["settings"])), data)
+    if settings is not None:
+        check_map_settings(loop_map, settings)
+    return loop_map
+
+
+def check_map_settings(loop_map: LoopMap, settings: dict) -> None:
+    """``InputError`` naming the map's file when it was made under other ``settings`` than a run's."""
+    stored = loop_map.settings
+    if stored != settings:
         differ = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
+        path = (loop_map.folder / LOOP_MAP) if loop_map.folder is not None else Path(loop_map.name)
         raise InputError(
             path,
             f"made with other settings ({', '.join(differ)}): its descriptors cannot be matched with "
             "this run's; run the prior again with this run's configuration and weights",
         )
-    return _from_arrays(path, run_dir, stored, data)
 
 
 def _from_arrays(path: Path, run_dir: Path, settings: dict, data: dict[str, np.ndarray]) -> LoopMap:

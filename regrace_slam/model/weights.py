@@ -18,7 +18,7 @@ from regrace_slam.config import ModelConfig
 from regrace_slam.errors import InputError
 from regrace_slam.io.atomic import atomic_path
 from regrace_slam.model.network import RegraceNet
-from regrace_slam.model.paths import DEFAULT_WEIGHTS
+from regrace_slam.model.paths import DEFAULT_WEIGHTS, check_weights_file
 
 WEIGHTS_FORMAT = "regrace-weights"
 WEIGHTS_VERSION = 1
@@ -52,8 +52,7 @@ def save_weights(path: str | Path, net: RegraceNet, scale: float, metadata: dict
 def load_weights(path: str | Path, device: str | torch.device = "cpu") -> TrainedModel:
     """The network stored in ``path``, in eval mode on ``device``."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "weights file not found")
+    check_weights_file(path)
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for a corrupt or foreign file
@@ -78,10 +77,7 @@ def load_weights(path: str | Path, device: str | torch.device = "cpu") -> Traine
 
 def load_default(device: str | torch.device = "cpu") -> TrainedModel:
     """The weights shipped with the project (``data/regrace_weights.pt``)."""
-    if not DEFAULT_WEIGHTS.is_file():
-        raise InputError(
-            DEFAULT_WEIGHTS, "shipped weights not found; train with 'regrace-slam train' or set model.weights"
-        )
+    check_weights_file(DEFAULT_WEIGHTS, shipped=True)
     return load_weights(DEFAULT_WEIGHTS, device)
 
 
