@@ -108,8 +108,10 @@ def _cell_components(xyz: np.ndarray, eps: float) -> np.ndarray | None:
     reach = eps + 2.0 * float(radius.max())
     near = _cells_near_other_components(cell_keys, comp, int(np.ceil(reach / side)))
     tree = cKDTree(centre[near], balanced_tree=False, compact_nodes=False)  # builds 2x faster
-    pairs = near[tree.query_pairs(reach, output_type="ndarray")]
-    pairs = pairs[comp[pairs[:, 0]] != comp[pairs[:, 1]]]
+    local = tree.query_pairs(reach, output_type="ndarray")
+    # Most pairs lie inside one component: drop them on the near cells' own (smaller) arrays.
+    near_comp = comp[near]
+    pairs = near[local[near_comp[local[:, 0]] != near_comp[local[:, 1]]]]
     a, b = pairs[:, 0], pairs[:, 1]
     gap2, reach, sure = spheres(a, b)
     comp = _merge(comp, pairs[sure])
