@@ -103,6 +103,7 @@ def run_slam(
     odometry: tuple[Path, str, str] | None = None,
     loader: LoaderOptions | None = None,
     priors: list[Path] | None = None,
+    joint: bool = False,
 ) -> dict:
     from regrace_slam.config import uses_labels
     from regrace_slam.io.folder import open_sequence
@@ -113,6 +114,10 @@ def run_slam(
     cfg = configured(config_file, weights, preset)
     if labels is not None:
         cfg.input.labels = labels
+    if joint:
+        if not priors:
+            raise InputError(None, "--joint optimises the prior maps with this run: give them with --prior")
+        cfg.loops.session_joint = True
     sequence = open_sequence(sequence_dir, **cfg.input.reader_options(), loader=loader)
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
     odometry_poses = None
@@ -238,6 +243,9 @@ def register(app: typer.Typer) -> None:
             help="run folders of earlier drives to relocalize in (one or more): cross-session loops "
             "place this run in their frame",
         ),
+        joint: bool = typer.Option(
+            False, "--joint", help="optimise the prior maps' submap poses with this run's (default: fixed)"
+        ),
     ) -> None:
         """Full SLAM on a sequence: odometry, submaps, REGRACE loop closures, iSAM2, outputs.
 
@@ -249,8 +257,9 @@ def register(app: typer.Typer) -> None:
         external = (odometry, odometry_format, odometry_frame) if odometry is not None else None
         loader = LoaderOptions.from_command_line(dataloader, sequence, topic, meta)
         run_slam(
-            sequence_dir, out, config, weights, labels, n, resume, not no_map, preset, external, loader, prior
-        )
+            sequence_dir, out, config, weights, labels, n, resume, not no_map, preset, external, loader,
+            prior, joint,
+        )  # fmt: skip
 
     @app.command("demo")
     def demo_command(

@@ -229,6 +229,12 @@ class LoopConfig(Section):
         "odometry between them, within the back-end's drift budget) before a session is placed in a "
         "prior map; one wrong loop alone then never moves it",
     )
+    session_joint: bool = Field(
+        False,
+        description="multi-session: optimise the prior maps' submap poses together with this session's "
+        "(each prior's chain of submaps, its first one anchored, joined by the cross-session loops); "
+        "False: the prior maps are held fixed",
+    )
 
     @model_validator(mode="after")
     def _paper_method(self) -> LoopConfig:

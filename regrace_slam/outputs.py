@@ -104,7 +104,28 @@ def session_metrics(result: SlamResult) -> dict:
         # own drift moves its frame off the truth's, and relocalizing in it can only inherit that
         "ate_in_prior_map_m": None if in_map is None else in_map[0],
         "ate_in_prior_map_from_placement_m": None if in_map is None else in_map[1],
+        **({"joint": _joint_metrics(result)} if result.config.loops.session_joint else {}),
     }
+
+
+def _joint_metrics(result: SlamResult) -> list[dict]:
+    """Per prior map, how far the joint optimisation moved its submaps, and its submap ATE (aligned)
+    before and after where it has ground truth."""
+    from regrace_slam.evaluation.trajectory import ate_rmse
+
+    out = []
+    for k, prior in enumerate(result.priors):
+        joint = result.prior_joint_poses[k] if k < len(result.prior_joint_poses) else None
+        entry = {"prior": prior.name, "joined": joint is not None}
+        if joint is not None:
+            shift = np.linalg.norm(joint[:, :3, 3] - prior.poses[:, :3, 3], axis=1)
+            entry["mean_shift_m"] = round(float(shift.mean()), 4)
+            entry["max_shift_m"] = round(float(shift.max()), 4)
+            if prior.true_poses is not None:
+                entry["submap_ate_before_m"] = round(float(ate_rmse(prior.poses, prior.true_poses)), 4)
+                entry["submap_ate_after_m"] = round(float(ate_rmse(joint, prior.true_poses)), 4)
+        out.append(entry)
+    return out
 
 
 def _ate_in_map(result: SlamResult, placed_scan: int) -> tuple[float, float] | None:
@@ -113,7 +134,7 @@ def _ate_in_map(result: SlamResult, placed_scan: int) -> tuple[float, float] | N
     their true poses; no alignment of the session itself."""
     from regrace_slam.evaluation.trajectory import align_poses, ate_errors, umeyama_align
 
-    poses = np.concatenate([p.poses for p in result.priors])
+    poses = np.concatenate([result.prior_poses(k) for k in range(len(result.priors))])
     truth = np.concatenate([p.true_poses for p in result.priors])
     rotation, translation = umeyama_align(truth[:, :3, 3], poses[:, :3, 3])  # truth -> map
     err = ate_errors(result.slam, align_poses(result.ground_truth, rotation, translation), align=False)
@@ -190,8 +211,13 @@ def write_plots(out: Path, result: SlamResult) -> None:
     gt = result.ground_truth
     priors, session_loops, title = None, None, f"sequence {result.sequence}: {len(loops)} loop closures"
     if result.priors:
-        prior_pos = {(p.name, int(i)): x[:3, 3] for p in result.priors for i, x in zip(p.submap_ids, p.poses)}
-        priors = [(p.name, p.poses[:, :3, 3]) for p in result.priors]
+        stand = [result.prior_poses(k) for k in range(len(result.priors))]
+        prior_pos = {
+            (p.name, int(i)): x[:3, 3]
+            for p, poses in zip(result.priors, stand, strict=True)
+            for i, x in zip(p.submap_ids, poses, strict=True)
+        }
+        priors = [(p.name, poses[:, :3, 3]) for p, poses in zip(result.priors, stand, strict=True)]
         session_loops = [
             (submap_pos[lp.query], prior_pos[(lp.prior, lp.candidate)], lp.is_true is not False)
             for lp in result.session_loops
@@ -226,8 +252,8 @@ RUN_INFO = "run.json"
 RUN_OUTPUTS = (
     *(f"{stem}{suffix}" for stem in ("poses_odometry", "poses_slam")
       for suffix in (".txt", ".tum", "_camera.txt", "_camera.tum")),
-    "loops.csv", "sessions.csv", "graph.g2o", "config.yaml", "trajectory.png", "errors.png", "map.ply",
-    "map_sessions.ply", "metrics.json", LOOP_MAP, RUN_INFO,
+    "loops.csv", "sessions.csv", "priors_joint.csv", "graph.g2o", "config.yaml", "trajectory.png",
+    "errors.png", "map.ply", "map_sessions.ply", "metrics.json", LOOP_MAP, RUN_INFO,
 )
 
 
@@ -273,6 +299,8 @@ def write_outputs(
     write_loops_csv(out / "loops.csv", result)
     if result.priors:
         write_loops_csv(out / "sessions.csv", result, sessions=True)
+    if any(p is not None for p in result.prior_joint_poses):
+        write_joint_priors(out / "priors_joint.csv", result)
     if result.loop_map is not None:
         result.loop_map.save(out / LOOP_MAP)
     result.graph.to_g2o(out / "graph.g2o")
@@ -294,6 +322,19 @@ def write_outputs(
             info["dataloader"] = sequence.loader_options
         atomic_write_text(out / RUN_INFO, json.dumps(info, indent=2) + "\n")
     return metrics
+
+
+def write_joint_priors(path: Path, result: SlamResult) -> None:
+    """``priors_joint.csv``: each jointly optimised prior's submap poses (T_frame_submap, the top
+    three rows, row by row), one row per submap."""
+    with atomic_open(path, "w") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["prior", "submap", *[f"t{r}{c}" for r in range(3) for c in range(4)]])
+        for prior, joint in zip(result.priors, result.prior_joint_poses, strict=True):
+            if joint is None:
+                continue
+            for sid, pose in zip(prior.submap_ids, joint, strict=True):
+                writer.writerow([prior.name, int(sid), *[f"{v:.9g}" for v in pose[:3].ravel()]])
 
 
 def write_merged_map(out: Path, result: SlamResult) -> None:

@@ -78,6 +78,13 @@ class SlamResult:
     session_loops: list[LoopRecord] = field(default_factory=list)  # cross-session candidates
     placed_at: int | None = None  # the submap at which it was placed in the priors' frame
     first_pose_s: float | None = None  # from the process's start to the first scan's pose
+    # per prior, its submap poses as optimised jointly with this session (loops.session_joint), or None
+    prior_joint_poses: list[np.ndarray | None] = field(default_factory=list)
+
+    def prior_poses(self, k: int) -> np.ndarray:
+        """Prior ``k``'s submap poses as they stand after this run: jointly optimised, or as stored."""
+        joint = self.prior_joint_poses[k] if k < len(self.prior_joint_poses) else None
+        return self.priors[k].poses if joint is None else joint
 
 
 class SlamPipeline:
@@ -179,13 +186,14 @@ class SlamPipeline:
         if closer.sessions is not None:
             closer.sessions.finish()
         slam, submap_slam = self._write_back(front.poses, submaps, closer, timer)
+        joint = closer.sessions.joint_poses(closer.graph) if closer.sessions is not None else []
         return SlamResult(
             str(sequence.name), front.times, front.poses, slam,
             submaps, submap_slam, closer.loops, [(lp.query, lp.candidate) for lp in closer.removed],
             _timing_ms(timer.total, n, len(submaps), len(closer.loops)), time.perf_counter() - start_wall,
             gt, sequence.calib, closer.graph, cfg, closer.loop_map(str(sequence.name), settings), priors,
             closer.session_loops, closer.sessions.placed_at if closer.sessions is not None else None,
-            front.first_pose_at - process_start if front.first_pose_at and process_start else None,
+            front.first_pose_at - process_start if front.first_pose_at and process_start else None, joint,
         )  # fmt: skip
 
     # -- steps of a run -------------------------------------------------------------------------------

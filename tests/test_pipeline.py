@@ -421,6 +421,27 @@ def test_a_second_drive_relocalizes_in_the_first_run_as_a_prior(run_dir, tiny, w
     assert "relocalized at scan" in res.stdout
 
 
+def test_a_joint_second_drive_writes_the_priors_poses_it_optimised(run_dir, tiny, weights, tmp_path):
+    """``--joint``: placed as with the prior held fixed, and the prior's submaps optimised with the
+    drive: ``priors_joint.csv`` holds one row per prior submap, and ``metrics.json`` says how far
+    they moved and what that did to the prior's own submap ATE."""
+    import csv
+
+    out = tmp_path / "joint"
+    res = _cli("run", str(tiny), "--out", str(out), "--weights", str(weights), "-n", "150", "--no-map",
+               "--prior", str(run_dir), "--joint", timeout=900)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    sessions = json.loads((out / "metrics.json").read_text())["sessions"]
+    assert sessions["placed"] is not None and sessions["loops"]["false"] == 0
+    (joint,) = sessions["joint"]
+    assert joint["prior"] == run_dir.name and joint["joined"] and joint["max_shift_m"] >= 0
+    assert joint["submap_ate_before_m"] > 0 and joint["submap_ate_after_m"] > 0
+    rows = list(csv.DictReader((out / "priors_joint.csv").open()))
+    prior_submaps = np.load(run_dir / "loop_map.npz")["submap_ids"]
+    assert [int(r["submap"]) for r in rows] == prior_submaps.tolist()
+    assert {r["prior"] for r in rows} == {run_dir.name}
+
+
 def test_a_prior_made_with_other_settings_is_one_error_line(run_dir, tiny, weights, tmp_path):
     cfg = tmp_path / "other.yaml"
     cfg.write_text("objects:\n  min_voxels: 777\n")
@@ -432,6 +453,9 @@ def test_a_prior_made_with_other_settings_is_one_error_line(run_dir, tiny, weigh
     assert not (out / "metrics.json").exists()
     res = _cli("run", str(tiny), "--out", str(out), "--prior", str(tmp_path), timeout=300)
     assert res.returncode != 0 and "loop_map.npz: not found" in res.stderr and "Traceback" not in res.stderr
+    res = _cli("run", str(tiny), "--out", str(out), "--joint", timeout=300)
+    assert res.returncode != 0 and "--joint" in res.stderr and "--prior" in res.stderr
+    assert "Traceback" not in res.stderr and not (out / "metrics.json").exists()
 
 
 @pytest.fixture(scope="module")

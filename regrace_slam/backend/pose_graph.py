@@ -76,6 +76,14 @@ def poses_from_values(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
     return keys, poses
 
 
+MAP_KEY_BITS = 32  # submap ids of a session stay below 2**32; a prior map's nodes sit above
+
+
+def map_key(map_index: int, submap_id: int) -> int:
+    """The graph key of submap ``submap_id`` of prior map ``map_index`` (``add_map``)."""
+    return ((int(map_index) + 1) << MAP_KEY_BITS) | int(submap_id)
+
+
 class PoseGraph:
     """The back-end's pose graph. Typical use, once per submap::
 
@@ -108,6 +116,7 @@ class PoseGraph:
         self._odom: dict[int, np.ndarray] = {}
         self._path: dict[int, float] = {}  # odometry path length from the first node (m)
         self._guess: dict[int, np.ndarray] = {}  # initial value of nodes not yet committed
+        self._maps: dict[int, np.ndarray] = {}  # prior map index -> its submap ids (``add_map``)
         self._cached_estimate: gtsam.Values | None = gtsam.Values()
 
     # ---------------------------------------------------------------- building
@@ -202,11 +211,66 @@ class PoseGraph:
         self._pending_slots.append(("fixed", len(self._fixed)))
         self._fixed.append(factor)
 
-    def place(self, submap_id: int, T_frame_submap: np.ndarray, information: np.ndarray) -> np.ndarray:
-        """Express the whole graph in another frame, the one where submap ``submap_id`` is at
-        ``T_frame_submap`` (a verified loop to a fixed map): every pose X becomes T @ X, and that
-        loop, as a unary factor with its ``information``, replaces the first submap's prior as the
-        graph's anchor. iSAM2 restarts from the moved estimate. Returns T."""
+    def add_map(self, map_index: int, submap_ids: np.ndarray, poses: np.ndarray) -> None:
+        """Nodes for a prior map's submaps (keys ``map_key(map_index, id)``), to optimise it jointly
+        with this session (``loops.session_joint``): its first submap held at its pose by the prior
+        factor, and between each two consecutive submaps their stored relative pose with the
+        odometry noise for the distance between them. The map stays apart from the session's own
+        nodes (``estimate``; ``map_estimate`` reads it) until a loop joins them (``add_map_loop``)."""
+        map_index = int(map_index)
+        if map_index in self._maps:
+            return
+        ids = np.asarray(submap_ids, dtype=np.int64).ravel()
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        if ids.size == 0 or poses.shape[0] != ids.size:
+            raise ValueError(f"a prior map needs one pose per submap: {ids.size} ids, {poses.shape[0]} poses")
+        keys = [map_key(map_index, i) for i in ids]
+        factors = [gtsam.PriorFactorPose3(keys[0], _pose3(poses[0]), diagonal_sigmas(self.cfg.prior_sigmas))]
+        for k in range(1, ids.size):
+            delta = np.linalg.inv(poses[k - 1]) @ poses[k]
+            noise = self._odometry_noise(float(np.linalg.norm(delta[:3, 3])))
+            factors.append(gtsam.BetweenFactorPose3(keys[k - 1], keys[k], _pose3(delta), noise))
+        for key, pose, factor in zip(keys, poses, factors, strict=True):
+            self._pending_factors.add(factor)
+            self._pending_slots.append(("fixed", len(self._fixed)))
+            self._fixed.append(factor)
+            self._pending_values.insert(key, _pose3(pose))
+        self._maps[map_index] = ids
+
+    def add_map_loop(
+        self, submap_id: int, map_index: int, candidate_id: int, T_query_candidate: np.ndarray,
+        information: np.ndarray,
+    ) -> None:  # fmt: skip
+        """A verified cross-session loop, as a fixed (known inlier) between-factor from a session
+        submap to a prior map's node (``add_map``)."""
+        if int(submap_id) not in self._odom:
+            raise ValueError(f"loop from submap {submap_id}, which is not in the pose graph")
+        if int(map_index) not in self._maps:
+            raise ValueError(f"loop into prior map {map_index}, which is not in the pose graph")
+        factor = self._map_loop_factor(submap_id, map_index, candidate_id, T_query_candidate, information)
+        self._pending_factors.add(factor)
+        self._pending_slots.append(("fixed", len(self._fixed)))
+        self._fixed.append(factor)
+
+    @staticmethod
+    def _map_loop_factor(submap_id, map_index, candidate_id, T_query_candidate, information):
+        noise = gaussian_from_information(np.asarray(information, dtype=np.float64))
+        key = map_key(map_index, candidate_id)
+        return gtsam.BetweenFactorPose3(int(submap_id), key, _pose3(T_query_candidate), noise)
+
+    def place(
+        self,
+        submap_id: int,
+        T_frame_submap: np.ndarray,
+        information: np.ndarray,
+        map_loop: tuple[int, int, np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """Express the session in another frame, the one where submap ``submap_id`` is at
+        ``T_frame_submap`` (a verified loop to a prior map): every session pose X becomes T @ X, and
+        that loop replaces the first submap's prior as the session's anchor: a unary factor with its
+        ``information`` when the prior map is held fixed, or, with ``map_loop`` (map index,
+        candidate id, T_query_candidate), a between-factor to that map's node (``add_map``), whose
+        own prior then anchors both. iSAM2 restarts from the moved estimate. Returns T."""
         if int(submap_id) not in self._odom:
             raise ValueError(f"submap {submap_id} is not in the pose graph")
         if self._pending_slots or self._pending_removals:
@@ -214,10 +278,15 @@ class PoseGraph:
         target = _pose3(T_frame_submap)
         T = target.compose(self._estimate.atPose3(int(submap_id)).inverse())
         moved = gtsam.Values()
+        session = set(self._node_ids)
         for key in self._estimate.keys():
-            moved.insert(key, T.compose(self._estimate.atPose3(key)))
-        noise = gaussian_from_information(np.asarray(information, dtype=np.float64))
-        self._fixed[0] = gtsam.PriorFactorPose3(int(submap_id), target, noise)
+            pose = self._estimate.atPose3(key)
+            moved.insert(key, T.compose(pose) if key in session else pose)
+        if map_loop is None:
+            noise = gaussian_from_information(np.asarray(information, dtype=np.float64))
+            self._fixed[0] = gtsam.PriorFactorPose3(int(submap_id), target, noise)
+        else:
+            self._fixed[0] = self._map_loop_factor(submap_id, *map_loop, information)
         self._rebuild(moved)
         return T.matrix()
 
@@ -517,10 +586,20 @@ class PoseGraph:
         return {int(k): p for k, p in zip(keys, poses, strict=True)}
 
     def estimate_array(self) -> tuple[np.ndarray, np.ndarray]:
-        """(submap ids (M,) sorted, poses (M, 4, 4)) of the current estimate."""
+        """(submap ids (M,) sorted, poses (M, 4, 4)) of the current estimate (this session's)."""
         if self._estimate.size() == 0:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4))
-        return poses_from_values(self._estimate)
+        keys, poses = poses_from_values(self._estimate)
+        if not self._maps:
+            return keys, poses
+        own = keys < (1 << MAP_KEY_BITS)
+        return keys[own], poses[own]
+
+    def map_estimate(self, map_index: int) -> np.ndarray:
+        """(M, 4, 4) current poses of a prior map's submaps (``add_map``), in the order given."""
+        ids = self._maps[int(map_index)]
+        keys, poses = poses_from_values(self._estimate)
+        return poses[np.searchsorted(keys, [map_key(map_index, i) for i in ids])]
 
     def values(self) -> gtsam.Values:
         return gtsam.Values(self._estimate)
@@ -551,7 +630,7 @@ class PoseGraph:
         from regrace_slam.backend.g2o import write_g2o
 
         graph = gtsam.NonlinearFactorGraph()
-        for factor in self._fixed[1:]:
+        for factor in self._fixed:
             if isinstance(factor, gtsam.BetweenFactorPose3):  # g2o has no unary edges
                 graph.add(factor)
         for loop in self._loops.values():

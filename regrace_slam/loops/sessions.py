@@ -2,8 +2,10 @@
 
 Each submap with a descriptor is looked up in every prior map without time exclusion (another
 session's submaps are never too recent), re-ranked and registered as in-session revisits are. A
-prior map's poses are held fixed, so a verified cross-session loop is a unary factor on the query
-submap's pose (``PoseGraph.add_pose_prior``). Until the session is placed in the prior's frame, one
+prior map's poses are held fixed by default, so a verified cross-session loop is a unary factor on
+the query submap's pose (``PoseGraph.add_pose_prior``); with ``loops.session_joint`` the prior's
+submaps join the graph as nodes (``PoseGraph.add_map``) and the loop is a between-factor to one of
+them, so that both maps are optimised together. Until the session is placed in the prior's frame, one
 loop is never enough: ``loops.session_agreeing`` of them must agree with each other through the
 session's own odometry (the back-end's pairwise consistency test, with the prior side taken as
 exact). The graph then moves into the prior's frame (``PoseGraph.place``), and each later loop joins
@@ -36,7 +38,8 @@ DISAGREES = "disagrees with the accepted cross-session loops"
 class _Candidate:
     record: LoopRecord
     information: np.ndarray
-    prior_pose: np.ndarray  # T_frame_candidate, fixed
+    prior_pose: np.ndarray  # T_frame_candidate as the prior map stored it
+    prior_index: int  # which prior map
 
 
 class SessionLinker:
@@ -100,7 +103,7 @@ class SessionLinker:
         record = registered_record(submap_id, detection, reg, truth, prior=prior.name)
         self.records.append(record)
         if reg.accepted:
-            self._judge(graph, _Candidate(record, reg.information, prior.poses[row]))
+            self._judge(graph, _Candidate(record, reg.information, prior.poses[row], k))
         return record
 
     def finish(self) -> None:
@@ -133,7 +136,12 @@ class SessionLinker:
             return
         agreeing = [c for c, kept in zip(items, keep, strict=True) if kept]
         newest = agreeing[-1]
-        graph.place(newest.record.query, _query_pose(newest), newest.information)
+        map_loop = None
+        if self.cfg.session_joint:
+            for cand in agreeing:
+                self._add_map(graph, cand.prior_index)
+            map_loop = (newest.prior_index, newest.record.candidate, newest.record.transform)
+        graph.place(newest.record.query, _query_pose(newest), newest.information, map_loop)
         self.placed_at = newest.record.query
         for cand in self._pending:
             if all(cand is not a for a in agreeing):
@@ -144,10 +152,30 @@ class SessionLinker:
 
     def _accept(self, graph: PoseGraph, candidates: list[_Candidate], in_graph: bool = False) -> None:
         for cand in candidates:
-            if not in_graph:
+            if in_graph:
+                pass
+            elif self.cfg.session_joint:
+                self._add_map(graph, cand.prior_index)
+                graph.add_map_loop(
+                    cand.record.query, cand.prior_index, cand.record.candidate, cand.record.transform,
+                    cand.information,
+                )  # fmt: skip
+            else:
                 graph.add_pose_prior(cand.record.query, _query_pose(cand), cand.information)
             cand.record.accepted, cand.record.reason = True, "accepted"
             self._accepted.append(cand)
+
+    def _add_map(self, graph: PoseGraph, k: int) -> None:
+        """A prior map's submaps as nodes of the graph, for the joint optimisation (once per map)."""
+        graph.add_map(k, self.priors[k].submap_ids, self.priors[k].poses)
+
+    def joint_poses(self, graph: PoseGraph) -> list[np.ndarray | None]:
+        """Per prior map, its submap poses as jointly optimised with this session (None where no
+        loop reached it, or the maps are held fixed)."""
+        if not self.cfg.session_joint:
+            return [None] * len(self.priors)
+        joined = {c.prior_index for c in self._accepted}
+        return [graph.map_estimate(k) if k in joined else None for k in range(len(self.priors))]
 
 
 def _query_pose(cand: _Candidate) -> np.ndarray:

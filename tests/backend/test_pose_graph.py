@@ -259,3 +259,39 @@ def test_a_graph_placed_in_another_frame_is_held_there_by_its_pose_priors(tmp_pa
     assert read_g2o(tmp_path / "g.g2o").num_poses == 20
     with pytest.raises(ValueError, match="not in the pose graph"):
         graph.add_pose_prior(99, np.eye(4), info)
+
+
+def test_a_prior_map_optimised_jointly_shares_the_error_with_the_session_that_revisits_it():
+    """``add_map`` nodes live beside the session's (``estimate`` leaves them out, ``map_estimate``
+    reads them); placed by a loop into one of them and joined by more, the bent prior map and the
+    straighter session share the error: the prior's shape moves towards the truth, which a prior
+    held fixed never does."""
+    from regrace_slam.backend.pose_graph import map_key
+    from regrace_slam.evaluation.trajectory import ate_rmse
+
+    truth = _square_drive(n_per_side=5)[:12]
+    prior = _drifted(truth, yaw_per_step=0.01)  # the earlier session's map: bent
+    session = _drifted(truth, yaw_per_step=0.0005)  # this session's odometry, in its own frame
+    graph = PoseGraph()
+    for i in range(12):
+        graph.add_submap(i, session[i])
+    graph.update()
+    ids = np.arange(100, 112)
+    graph.add_map(0, ids, prior)
+    graph.add_map(0, ids, prior)  # once per map
+    info = np.diag([1e5] * 3 + [1e4] * 3)
+    # Each session submap revisits the prior's submap at the same true place.
+    placed = graph.place(2, prior[2], info, map_loop=(0, 102, np.eye(4)))
+    assert placed.shape == (4, 4)
+    for i in range(3, 12):
+        graph.add_map_loop(i, 0, 100 + i, np.eye(4), info)
+    graph.update()
+    keys, poses = graph.estimate_array()
+    assert keys.tolist() == list(range(12))  # the map's nodes are not session submaps
+    joint = graph.map_estimate(0)
+    assert joint.shape == (12, 4, 4) and joint[0] == pytest.approx(prior[0], abs=1e-3)  # its anchor holds
+    assert ate_rmse(joint, truth) < 0.8 * ate_rmse(prior, truth)
+    assert ate_rmse(poses, truth) < ate_rmse(joint, truth)
+    assert graph.values().exists(map_key(0, 111))
+    with pytest.raises(ValueError, match="prior map 3"):
+        graph.add_map_loop(4, 3, 100, np.eye(4), info)

@@ -15,10 +15,12 @@ from tests.loops.object_world import make_world, observe, pose
 LOOPS = LoopConfig(top_k=10, threshold=10.0)
 
 
-def drive(world, truth: list[np.ndarray], rng, first_id: int = 0, priors=None, drift_deg: float = 0.0):
+def drive(
+    world, truth: list[np.ndarray], rng, first_id: int = 0, priors=None, drift_deg: float = 0.0, joint=False
+):
     """A session over ``truth`` (T_world_submap): odometry starts at the identity and bends by
     ``drift_deg`` per submap; ground truth is given in the first session's frame (``FRAME``)."""
-    closer = LoopCloser(LoopConfig(**LOOPS.model_dump()), priors=priors)
+    closer = LoopCloser(LoopConfig(**(LOOPS.model_dump() | {"session_joint": joint})), priors=priors)
     odom = np.eye(4)
     for k, true_pose in enumerate(truth):
         if k:
@@ -68,6 +70,36 @@ def test_a_second_drive_is_placed_in_the_first_map_and_keeps_its_loops_true(firs
     assert max(errors) < 1.0, errors  # in the first map's frame, without any alignment
     second_map = second.loop_map("second", {"model": "test"})
     assert second_map.frame == prior.frame  # a third session may use both as priors
+
+
+def test_a_joint_session_moves_the_prior_map_only_where_its_loops_reach(first_map):
+    """With ``session_joint`` the same drive is placed as with the prior held fixed, its loops stay
+    true, and the prior's submaps become graph nodes that the joint optimisation moves: the prior
+    stays anchored at its first submap, and where the loops join the two maps they agree."""
+    world, folder = first_map
+    prior = read_loop_map(folder, {"model": "test"})
+    second = drive(
+        world, SECOND, np.random.default_rng(6), first_id=100, priors=[prior], drift_deg=0.3, joint=True
+    )
+    linker = second.sessions
+    assert linker.placed_at is not None and linker.placed_at <= 100 + 17 + 2
+    accepted = [lp for lp in second.session_loops if lp.accepted]
+    assert len(accepted) >= LOOPS.session_agreeing and all(lp.is_true for lp in accepted)
+    (joint,) = linker.joint_poses(second.graph)
+    assert joint.shape == prior.poses.shape
+    shift = np.linalg.norm(joint[:, :3, 3] - prior.poses[:, :3, 3], axis=1)
+    assert shift[0] < 0.01 and shift.max() > 0.01, shift  # anchored at its first submap, moved elsewhere
+    estimate = second.graph.estimate()
+    assert sorted(estimate) == list(range(100, 100 + len(SECOND)))
+    row = {int(s): i for i, s in enumerate(prior.submap_ids)}
+    for lp in accepted:  # each loop holds between the session's pose and the prior's joint pose
+        implied = np.linalg.inv(estimate[lp.query]) @ joint[row[lp.candidate]]
+        assert np.linalg.norm(implied[:3, 3] - lp.transform[:3, 3]) < 0.3
+    errors = [
+        np.linalg.norm(estimate[k][:3, 3] - (FRAME_INV @ SECOND[k - 100])[:3, 3])
+        for k in range(linker.placed_at, 100 + len(SECOND))
+    ]
+    assert max(errors) < 1.0, errors
 
 
 def test_a_map_of_another_town_never_moves_the_session(first_map):
