@@ -12,6 +12,11 @@ that near, the share whose best-ranked cross-session candidate (the loop detecto
 loop database, without time exclusion, threshold aside) is that near; precision: of the candidates
 that pass the cross-session revisit threshold, the share that near. ATE after placing: the new
 drive's scans from the one where it was placed on, in the prior's frame, unaligned.
+
+``--ranks``: per new submap within ``--enter`` metres of the prior, where the global descriptor
+ranks the prior submaps within the first ``--radius`` (the embedding's share of the work: the
+detector re-ranks only the ``loops.top_k`` nearest descriptors), and the best consistency score
+over the whole prior map (what re-ranking every prior submap would find).
 """
 
 from __future__ import annotations
@@ -43,12 +48,44 @@ def run_ate(run: Path) -> tuple[float, float]:
     return ate_rmse(slam, truth), ate_rmse(slam, truth, align=False)
 
 
+def print_ranks(prior, new, cfg, nearest: np.ndarray, enter_m: float, radius_m: float) -> None:
+    """Per new submap near the prior: descriptor ranks of the prior submaps within ``radius_m``,
+    their consistency scores, and the best score over every prior submap with its distance."""
+    everything = cfg.loops.across_sessions().model_copy(update={"top_k": len(prior)})
+    detector = LoopDetector(everything, time_exclusion=False)
+    for i, sid in enumerate(prior.submap_ids):
+        descriptor = SubmapDescriptor(int(sid), prior.descriptors[i], prior.features[i])
+        detector.add(descriptor, prior.objects[i], 0.0)
+    row = {int(s): k for k, s in enumerate(prior.submap_ids)}
+    top_k, threshold = cfg.loops.top_k, everything.revisit_threshold
+    print(f"descriptor ranks (0 = nearest) of the prior submaps within {radius_m:g} m; the detector "
+          f"re-ranks the first {top_k}; threshold {threshold:g}")
+    beyond = within = 0
+    for i in np.flatnonzero(nearest <= enter_m):
+        desc = SubmapDescriptor(int(new.submap_ids[i]), new.descriptors[i], new.features[i])
+        scored = detector.rerank(desc, new.objects[i], detector.retrieve(desc, 0.0))
+        where = np.stack([prior.true_poses[row[c.candidate_id], :3, 3] for c in scored])
+        dist = np.linalg.norm(where - new.true_poses[i, :3, 3], axis=1)
+        scores = np.array([c.score for c in scored])
+        near = np.flatnonzero(dist <= radius_m)
+        best = int(np.argmax(scores))
+        if near.size:
+            within += 1
+            beyond += int(near.min() >= top_k)
+        print(f"  new #{i:3d} ({nearest[i]:4.1f} m from the prior): ranks {near.tolist()} scores "
+              f"{np.round(scores[near], 1).tolist()}; best score over the map {scores[best]:.1f}, "
+              f"{dist[best]:.1f} m away")
+    print(f"within {radius_m:g} m: {within} new submaps, {beyond} with every such prior submap ranked "
+          f"beyond the first {top_k}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("prior", type=Path)
     ap.add_argument("new", type=Path)
     ap.add_argument("--radius", type=float, nargs="+", default=[3.0, 10.0])
     ap.add_argument("--enter", type=float, default=10.0)
+    ap.add_argument("--ranks", action="store_true", help="descriptor ranks, scores over the whole prior")
     args = ap.parse_args()
     prior, new = read_loop_map(args.prior), read_loop_map(args.new)
     if prior.true_poses is None or new.true_poses is None:
@@ -71,6 +108,8 @@ def main() -> None:
         if detection.candidate_id >= 0:
             found[i] = np.linalg.norm(where[detection.candidate_id] - new_xyz[i])
             revisit[i] = detection.is_revisit
+    if args.ranks:
+        print_ranks(prior, new, cfg, nearest, args.enter, args.radius[0])
     sessions = json.loads((args.new / "metrics.json").read_text())["sessions"]
     placed = sessions["placed"]
     placed_index = None
