@@ -161,19 +161,27 @@ def simulated_street_submap(seq_dir: Path, cfg: SubmapConfig):
 
 
 def both_modes(submap, cfg: ObjectConfig, r: int) -> None:
-    """The same submap's objects from its labels and label-free, each with its parts."""
+    """The same submap's objects from its labels and label-free, each with its parts and their
+    cost per unit of work (per clustered voxel, per object), so that the two modes' code can be
+    compared apart from how much each keeps."""
     objs, wall, cpu = timed(lambda: extract_objects(submap, cfg), r)
     row(f"labelled: extract_objects ({len(submap.points)} voxels)", wall, cpu, f"{len(objs)} objects")
+    keep = ~np.isin(submap.labels, cfg.excluded_classes)
+    kept, kept_labels = submap.points[keep], submap.labels[keep]
+    cluster, wall, cpu = timed(lambda: cluster_points(kept, cfg.eps_m, cfg.min_samples, kept_labels), r)
+    row("  of which clustering", wall, cpu, f"{len(kept)} voxels, {cpu * 1e3 / len(kept):.2f} us a voxel")
+    _, wall, cpu = timed(lambda: objects_from_clusters(kept, cluster, kept_labels, 0, cfg.min_voxels, cfg), r)
+    row("  of which centres, FPS and normals", wall, cpu, f"{cpu / max(len(objs), 1):.1f} ms an object")
     objs, wall, cpu = timed(lambda: extract_objects_labelfree(submap.points, cfg), r)
     row("label-free: extract_objects_labelfree", wall, cpu, f"{len(objs)} objects")
     ground, wall, cpu = timed(lambda: ground_mask(submap.points, cfg), r)
     row("  of which ground removal", wall, cpu, f"{ground.mean():.0%} ground")
     rest = submap.points[~ground]
     cluster, wall, cpu = timed(lambda: cluster_points(rest, cfg.labelfree_eps_m, cfg.min_samples), r)
-    row("  of which clustering", wall, cpu, f"{len(rest)} voxels")
+    row("  of which clustering", wall, cpu, f"{len(rest)} voxels, {cpu * 1e3 / len(rest):.2f} us a voxel")
     min_voxels = cfg.labelfree_min_voxels
     _, wall, cpu = timed(lambda: objects_from_clusters(rest, cluster, None, 0, min_voxels, cfg), r)
-    row("  of which centres, FPS and normals", wall, cpu)
+    row("  of which centres, FPS and normals", wall, cpu, f"{cpu / max(len(objs), 1):.1f} ms an object")
 
 
 def main() -> None:

@@ -5,9 +5,9 @@ serves every class instead of one search per class.
 
 With ``min_samples <= 2`` every point that has a neighbour within ``eps`` is a core point, so DBSCAN is
 exactly the connected components of the ``eps``-radius graph (points with no neighbour are noise). That
-case, the reference setting, runs on grid cells, a scipy k-d tree and sparse connected components,
-several times faster than the general DBSCAN of scikit-learn or open3d (see
-benchmarks/bench_objects.py); other values of ``min_samples`` use scikit-learn's DBSCAN.
+case, the reference setting, runs on grid cells joined by a compiled union-find, several times
+faster than the general DBSCAN of scikit-learn or open3d (see benchmarks/bench_objects.py); other
+values of ``min_samples`` use scikit-learn's DBSCAN.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from regrace_slam.geometry import norms3
+from regrace_slam.jit import lazy_njit
 
 NOISE = -1
 
@@ -57,6 +58,20 @@ NEIGHBOUR_STEPS = [
     for dz in (-1, 0, 1)
     if (dx, dy, dz) > (0, 0, 0)
 ]
+# Every offset to a cell whose cube comes within eps of a cell's (side eps / sqrt(6)): along an
+# axis the gap is max(|d| - 1, 0) sides, so the squared gaps sum to at most 6 sides squared (137
+# offsets, one of each opposite pair).
+REACH_STEPS = [
+    (dx, dy, dz)
+    for dx in range(-3, 4)
+    for dy in range(-3, 4)
+    for dz in range(-3, 4)
+    if (dx, dy, dz) > (0, 0, 0) and sum(max(abs(d) - 1, 0) ** 2 for d in (dx, dy, dz)) <= 6
+]
+
+
+def _packed_steps(steps: list[tuple[int, int, int]]) -> np.ndarray:
+    return np.array([(dx << 2 * KEY_BITS) + (dy << KEY_BITS) + dz for dx, dy, dz in steps], dtype=np.int64)
 
 
 def _cell_components(xyz: np.ndarray, eps: float) -> np.ndarray | None:
@@ -64,65 +79,156 @@ def _cell_components(xyz: np.ndarray, eps: float) -> np.ndarray | None:
 
     Cells have side eps / sqrt(6): a cell is a clique (diagonal under eps), and so is any pair of
     face-adjacent cells (no two of their points are more than eps apart); edge and corner neighbours
-    whose points are close enough join too. That joins most cells for the price of 13 sorted lookups.
-    Of the remaining cell pairs within reach, only those between two different components matter,
-    so the pair search runs only on cells with another component nearby: such a pair is joined for
-    sure when the bounding spheres of its points are within eps of each other, never when they are
-    more than eps apart, and checked point by point in between. Same result as
-    ``_point_components`` with far fewer pairs. None when the points span too many cells to index."""
+    whose points are close enough join too. That joins most cells for the price of 13 lookups a
+    cell. Of the other cell pairs within reach (``REACH_STEPS``), only those between two different
+    components matter, so that search runs only on cells with another component nearby and skips
+    every pair already joined: a pair is joined for sure when the bounding spheres of its points are
+    within eps of each other, never when they are more than eps apart, and checked point by point
+    in between. Both passes are one compiled union-find over a hash table of the cells. Same result
+    as ``_point_components`` with far fewer pairs. None when the points span too many cells to index."""
     side = eps / np.sqrt(6.0) * (1.0 - 1e-9)
     keys = np.floor(xyz / side).astype(np.int64)
     keys -= keys.min(axis=0)
-    if keys.max() >= (1 << KEY_BITS) - 1:  # the +1 neighbour lookups must not carry into the next axis
+    if keys.max() >= (1 << KEY_BITS) - 4:  # a step of up to 3 must not carry into the next axis
         return None
     packed = (keys[:, 0] << 2 * KEY_BITS) | (keys[:, 1] << KEY_BITS) | keys[:, 2]
     cell_keys, cell, count = np.unique(packed, return_inverse=True, return_counts=True)
     n_cells = count.shape[0]
     centre = np.stack([np.bincount(cell, weights=xyz[:, a], minlength=n_cells) for a in range(3)], 1)
     centre /= count[:, None]
-    radius = np.zeros(n_cells)
-    np.maximum.at(radius, cell, norms3(xyz - centre[cell]))
-
-    def spheres(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Squared centre distance and summed radius of cell pairs, and whether every point pair
-        of the two cells is within eps (their bounding spheres are)."""
-        diff = centre[a] - centre[b]
-        gap2 = np.einsum("ij,ij->i", diff, diff)
-        reach = radius[a] + radius[b]
-        return gap2, reach, (reach <= eps) & (gap2 <= (eps - reach) ** 2)
-
-    # The 13 neighbours of a cell one way round: the 3 face neighbours are linked for sure, the 10
-    # edge and corner neighbours when their points are close enough. This joins most fragments of a
-    # surface before the pair search, which then runs on fewer cells (below).
-    links = []
-    for dx, dy, dz in NEIGHBOUR_STEPS:
-        pos, found = _neighbours(cell_keys, dx, dy, dz)
-        src = np.flatnonzero(found)
-        dst = pos[src]
-        if abs(dx) + abs(dy) + abs(dz) > 1:
-            linked = spheres(src, dst)[2]
-            src, dst = src[linked], dst[linked]
-        links.append(np.stack([src, dst], axis=1))
-    comp = _graph_components(n_cells, np.concatenate(links))
-
-    reach = eps + 2.0 * float(radius.max())
-    near = _cells_near_other_components(cell_keys, comp, int(np.ceil(reach / side)))
-    tree = cKDTree(centre[near], balanced_tree=False, compact_nodes=False)  # builds 2x faster
-    local = tree.query_pairs(reach, output_type="ndarray")
-    # Most pairs lie inside one component: drop them on the near cells' own (smaller) arrays.
-    near_comp = comp[near]
-    pairs = near[local[near_comp[local[:, 0]] != near_comp[local[:, 1]]]]
-    a, b = pairs[:, 0], pairs[:, 1]
-    gap2, reach, sure = spheres(a, b)
-    comp = _merge(comp, pairs[sure])
-    maybe = ~sure & (gap2 <= (eps + reach) ** 2) & (comp[a] != comp[b])
-    comp = _merge(comp, _exact_cell_links(xyz, cell, count, pairs[maybe], eps))
+    radius = _group_extremes(cell, norms3(xyz - centre[cell]), n_cells)[1]
+    order = np.argsort(cell, kind="stable")  # each cell's points, cell by cell
+    start = np.concatenate(([0], np.cumsum(count)[:-1]))
+    bits = max(4, int(np.ceil(np.log2(2 * n_cells))))
+    table = _hash_table(cell_keys, bits)
+    parent = np.arange(n_cells, dtype=np.int64)
+    args = (cell_keys, table, bits, parent, centre, radius, start, count, order, xyz, eps)
+    _link_cells(np.arange(n_cells, dtype=np.int64), _packed_steps(NEIGHBOUR_STEPS), False, *args)
+    comp = _roots(parent)
+    near = _cells_near_other_components(cell_keys, comp, 3)
+    _link_cells(near.astype(np.int64), _packed_steps(REACH_STEPS), True, *args)
+    comp = _roots(parent)
     # Isolated points: alone in their cell and in their component.
     cells_per_comp = np.bincount(comp, minlength=n_cells)
     lonely = (count == 1) & (cells_per_comp[comp] == 1)
     out = comp[cell]
     out[lonely[cell]] = NOISE
     return out
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+@lazy_njit(cache=True)
+def _hash_table(keys, bits):  # pragma: no cover - compiled
+    """Open-addressing table (2**bits slots, linear probing) from each key to its index: (slots, 2),
+    the key and its index side by side, so that a lookup reads one cache line."""
+    size = 1 << bits
+    table = np.full((size, 2), -1, np.int64)
+    shift = np.uint64(64 - bits)
+    for i in range(keys.shape[0]):
+        slot = np.int64((np.uint64(keys[i]) * _GOLDEN) >> shift)
+        while table[slot, 0] != -1:
+            slot = (slot + 1) & (size - 1)
+        table[slot, 0] = keys[i]
+        table[slot, 1] = i
+    return table
+
+
+@lazy_njit(cache=True)
+def _group_extremes(group, values, n):  # pragma: no cover - compiled
+    """(smallest, largest) of ``values`` in each of the ``n`` groups (every group non-empty)."""
+    low = np.empty(n, values.dtype)
+    high = np.empty(n, values.dtype)
+    seen = np.zeros(n, np.bool_)
+    for i in range(group.shape[0]):
+        g, v = group[i], values[i]
+        if not seen[g]:
+            seen[g] = True
+            low[g] = v
+            high[g] = v
+        elif v < low[g]:
+            low[g] = v
+        elif v > high[g]:
+            high[g] = v
+    return low, high
+
+
+@lazy_njit(cache=True)
+def _roots(parent):  # pragma: no cover - compiled
+    """The root of every element of a union-find (its paths halved on the way)."""
+    out = np.empty(parent.shape[0], np.int64)
+    for i in range(parent.shape[0]):
+        root = i
+        while parent[root] != root:
+            parent[root] = parent[parent[root]]
+            root = parent[root]
+        out[i] = root
+    return out
+
+
+@lazy_njit(cache=True)
+def _link_cells(
+    cells, steps, exact, keys, table, bits, parent, centre, radius, start, count, order, xyz, eps,
+):  # pragma: no cover - compiled  # fmt: skip
+    """Join, in ``parent`` (a union-find over the cells), each cell of ``cells`` with the cell one
+    step of ``steps`` away when any two of their points are within eps: face steps always; other
+    steps when the two bounding spheres say so, or, with ``exact``, when two points are."""
+    size = 1 << bits
+    shift = np.uint64(64 - bits)
+    eps2 = eps * eps
+    face = (1 << 2 * KEY_BITS, 1 << KEY_BITS, 1)
+    for a in cells:
+        for step in steps:
+            target = keys[a] + step
+            if target < 0:
+                continue
+            slot = np.int64((np.uint64(target) * _GOLDEN) >> shift)
+            b = -1
+            while table[slot, 0] != -1:
+                if table[slot, 0] == target:
+                    b = table[slot, 1]
+                    break
+                slot = (slot + 1) & (size - 1)
+            if b < 0:
+                continue
+            ra = a
+            while parent[ra] != ra:
+                parent[ra] = parent[parent[ra]]
+                ra = parent[ra]
+            rb = b
+            while parent[rb] != rb:
+                parent[rb] = parent[parent[rb]]
+                rb = parent[rb]
+            if ra == rb:
+                continue
+            join = step == face[0] or step == face[1] or step == face[2]
+            if not join:
+                dx = centre[a, 0] - centre[b, 0]
+                dy = centre[a, 1] - centre[b, 1]
+                dz = centre[a, 2] - centre[b, 2]
+                gap2 = dx * dx + dy * dy + dz * dz
+                reach = radius[a] + radius[b]
+                if reach <= eps and gap2 <= (eps - reach) ** 2:
+                    join = True
+                elif exact and gap2 <= (eps + reach) ** 2:
+                    for i in range(start[a], start[a] + count[a]):
+                        p = order[i]
+                        for j in range(start[b], start[b] + count[b]):
+                            q = order[j]
+                            ex = xyz[p, 0] - xyz[q, 0]
+                            ey = xyz[p, 1] - xyz[q, 1]
+                            ez = xyz[p, 2] - xyz[q, 2]
+                            if ex * ex + ey * ey + ez * ez <= eps2:
+                                join = True
+                                break
+                        if join:
+                            break
+            if join:
+                if ra < rb:
+                    parent[rb] = ra
+                else:
+                    parent[ra] = rb
 
 
 def _cells_near_other_components(cell_keys: np.ndarray, comp: np.ndarray, reach_cells: int) -> np.ndarray:
@@ -140,10 +246,7 @@ def _cells_near_other_components(cell_keys: np.ndarray, comp: np.ndarray, reach_
     block_of = (blocks[0] << 2 * KEY_BITS) | (blocks[1] << KEY_BITS) | blocks[2]
     block_keys, block = np.unique(block_of, return_inverse=True)
     n_blocks = block_keys.shape[0]
-    low = np.full(n_blocks, np.iinfo(np.int64).max)
-    high = np.full(n_blocks, -1)
-    np.minimum.at(low, block, comp)
-    np.maximum.at(high, block, comp)
+    low, high = _group_extremes(block, comp, n_blocks)
     pure = low == high  # one component in the block
     alone = pure.copy()  # ... and in its neighbourhood
     for step in NEIGHBOUR_STEPS:
@@ -161,44 +264,6 @@ def _neighbours(sorted_keys: np.ndarray, dx: int, dy: int, dz: int) -> tuple[np.
     target = sorted_keys + ((dx << 2 * KEY_BITS) + (dy << KEY_BITS) + dz)
     pos = np.minimum(np.searchsorted(sorted_keys, target), sorted_keys.shape[0] - 1)
     return pos, sorted_keys[pos] == target
-
-
-def _merge(comp: np.ndarray, links: np.ndarray) -> np.ndarray:
-    """Component ids after joining the cells of each pair in ``links``."""
-    if len(links) == 0:
-        return comp
-    return _graph_components(int(comp.max()) + 1, comp[links])[comp]
-
-
-def _exact_cell_links(
-    xyz: np.ndarray, cell: np.ndarray, count: np.ndarray, pairs: np.ndarray, eps: float
-) -> np.ndarray:
-    """The cell pairs among ``pairs`` with at least one point pair within eps."""
-    if len(pairs) == 0:
-        return pairs
-    order = np.argsort(cell, kind="stable")
-    start = np.concatenate(([0], np.cumsum(count)[:-1]))
-    na, nb = count[pairs[:, 0]], count[pairs[:, 1]]
-    links = []
-    # Chunks bound the memory of the expanded point pairs (cells of raw, unvoxelized points can be full).
-    budget = 4_000_000
-    sizes = na * nb
-    bounds = np.searchsorted(np.cumsum(sizes), np.arange(budget, sizes.sum() + budget, budget), side="right")
-    lo = 0
-    for hi in np.unique(np.append(bounds, len(pairs))):
-        hi = max(int(hi), lo + 1)
-        if lo >= len(pairs):
-            break
-        chunk = np.arange(lo, min(hi, len(pairs)))
-        k = sizes[chunk]
-        owner = np.repeat(chunk, k)
-        within = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k)
-        ia = order[start[pairs[owner, 0]] + within // nb[owner]]
-        ib = order[start[pairs[owner, 1]] + within % nb[owner]]
-        close = np.sum((xyz[ia] - xyz[ib]) ** 2, axis=1) <= eps * eps
-        links.append(np.unique(owner[close]))
-        lo = hi
-    return pairs[np.concatenate(links)] if links else pairs[:0]
 
 
 def _components(xyz: np.ndarray, eps: float) -> np.ndarray:

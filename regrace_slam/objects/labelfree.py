@@ -17,6 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from regrace_slam.config import ObjectConfig
+from regrace_slam.jit import lazy_njit
 from regrace_slam.objects.assemble import empty_objects, objects_from_clusters
 from regrace_slam.objects.clustering import cluster_points
 from regrace_slam.objects.types import SubmapObjects
@@ -40,17 +41,32 @@ def _cell_lows(xyz: np.ndarray, cell_m: float):
             f"of {cell_m} m cells (far outliers?)"
         )
     cell = ij[:, 0] * shape[1] + ij[:, 1]
-    # A low quantile of z per cell: sort by (cell, z) and pick inside each cell's run. A sort by z,
-    # then a stable sort by cell, is the same order as np.lexsort at a quarter of its cost.
-    by_z = np.argsort(xyz[:, 2])
-    order = by_z[np.argsort(cell[by_z], kind="stable")]
-    counts = np.bincount(cell, minlength=shape[0] * shape[1])
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    occupied = counts > 0
-    pick = starts[occupied] + np.floor(_CELL_QUANTILE * (counts[occupied] - 1)).astype(np.int64)
-    low = np.full(shape[0] * shape[1], np.inf)
-    low[occupied] = xyz[order[pick], 2]
-    return cell, origin, shape, low.reshape(shape), occupied.reshape(shape)
+    low, counts = _cell_quantiles(cell, np.ascontiguousarray(xyz[:, 2]), shape[0] * shape[1], _CELL_QUANTILE)
+    return cell, origin, shape, low.reshape(shape), (counts > 0).reshape(shape)
+
+
+@lazy_njit(cache=True)
+def _cell_quantiles(cell, z, n_cells, quantile):  # pragma: no cover - compiled
+    """(low height, point count) of each cell: the value at rank floor(quantile * (count - 1)) of
+    its points' z (inf where empty). A counting sort by cell, then a sort within each cell's few
+    points, instead of one sort of all of them."""
+    counts = np.zeros(n_cells, np.int64)
+    for c in cell:
+        counts[c] += 1
+    fill = np.zeros(n_cells, np.int64)
+    for c in range(1, n_cells):
+        fill[c] = fill[c - 1] + counts[c - 1]
+    start = fill.copy()
+    grouped = np.empty(z.shape[0])
+    for i in range(z.shape[0]):
+        grouped[fill[cell[i]]] = z[i]
+        fill[cell[i]] += 1
+    low = np.full(n_cells, np.inf)
+    for c in range(n_cells):
+        if counts[c]:
+            run = np.sort(grouped[start[c] : start[c] + counts[c]])
+            low[c] = run[int(np.floor(quantile * (counts[c] - 1)))]
+    return low, counts
 
 
 def _opening(low: np.ndarray, occupied: np.ndarray, size: int) -> np.ndarray:
