@@ -96,7 +96,10 @@ def main() -> None:
             graph.add(f)
         result = gtsam.LevenbergMarquardtOptimizer(graph, start).optimize()
         optimized = np.stack([result.atPose3(i).matrix() for i in range(n)])
-        scans = interpolate_scan_poses(odometry, anchors, odometry[anchors], optimized)
+        # Windows can anchor out of order or share a scan: interpolate over distinct anchors, as a run does.
+        order = np.argsort(anchors, kind="stable")
+        keep = order[np.unique(anchors[order], return_index=True)[1]]
+        scans = interpolate_scan_poses(odometry, anchors[keep], odometry[anchors[keep]], optimized[keep])
         return rmse(ate_errors(scans, gt)), rmse(ate_errors(optimized, truth))
 
     odo = rmse(ate_errors(odometry, gt))
