@@ -115,7 +115,7 @@ def _joint_metrics(result: SlamResult) -> list[dict]:
 
     out = []
     for k, prior in enumerate(result.priors):
-        joint = result.prior_joint_poses[k] if k < len(result.prior_joint_poses) else None
+        joint = result.prior_joint(k)
         entry = {"prior": prior.name, "joined": joint is not None}
         if joint is not None:
             shift = np.linalg.norm(joint[:, :3, 3] - prior.poses[:, :3, 3], axis=1)
@@ -330,7 +330,8 @@ def write_joint_priors(path: Path, result: SlamResult) -> None:
     with atomic_open(path, "w") as fh:
         writer = csv.writer(fh)
         writer.writerow(["prior", "submap", *[f"t{r}{c}" for r in range(3) for c in range(4)]])
-        for prior, joint in zip(result.priors, result.prior_joint_poses, strict=True):
+        for k, prior in enumerate(result.priors):
+            joint = result.prior_joint(k)
             if joint is None:
                 continue
             for sid, pose in zip(prior.submap_ids, joint, strict=True):

@@ -81,9 +81,13 @@ class SlamResult:
     # per prior, its submap poses as optimised jointly with this session (loops.session_joint), or None
     prior_joint_poses: list[np.ndarray | None] = field(default_factory=list)
 
+    def prior_joint(self, k: int) -> np.ndarray | None:
+        """Prior ``k``'s submap poses as optimised jointly with this run, or None."""
+        return self.prior_joint_poses[k] if k < len(self.prior_joint_poses) else None
+
     def prior_poses(self, k: int) -> np.ndarray:
         """Prior ``k``'s submap poses as they stand after this run: jointly optimised, or as stored."""
-        joint = self.prior_joint_poses[k] if k < len(self.prior_joint_poses) else None
+        joint = self.prior_joint(k)
         return self.priors[k].poses if joint is None else joint
 
 

@@ -149,7 +149,6 @@ class PoseGraph:
             raise ValueError(f"submap {submap_id} is already in the pose graph")
         pose = _pose3(odom_pose)
         odom_pose = pose.matrix()
-        index = len(self._fixed)
         if not self._node_ids:
             factor = gtsam.PriorFactorPose3(submap_id, pose, diagonal_sigmas(self.cfg.prior_sigmas))
             guess = odom_pose
@@ -165,9 +164,7 @@ class PoseGraph:
             factor = gtsam.BetweenFactorPose3(prev, submap_id, _pose3(delta), noise)
             # Start from the corrected previous pose so a new node joins the optimized map.
             guess = self._current_pose(prev) @ delta
-        self._fixed.append(factor)
-        self._pending_factors.add(factor)
-        self._pending_slots.append(("fixed", index))
+        self._add_fixed(factor)
         self._pending_values.insert(submap_id, _pose3(guess))
         self._guess[submap_id] = guess
         self._node_ids.append(submap_id)
@@ -206,7 +203,11 @@ class PoseGraph:
         if submap_id not in self._odom:
             raise ValueError(f"pose prior on submap {submap_id}, which is not in the pose graph")
         noise = gaussian_from_information(np.asarray(information, dtype=np.float64))
-        factor = gtsam.PriorFactorPose3(submap_id, _pose3(T_world_submap), noise)
+        self._add_fixed(gtsam.PriorFactorPose3(submap_id, _pose3(T_world_submap), noise))
+
+    def _add_fixed(self, factor: gtsam.NonlinearFactor) -> None:
+        """A factor that is never removed and is a known inlier (prior, odometry, a verified
+        cross-session loop), buffered for the next update."""
         self._pending_factors.add(factor)
         self._pending_slots.append(("fixed", len(self._fixed)))
         self._fixed.append(factor)
@@ -231,9 +232,7 @@ class PoseGraph:
             noise = self._odometry_noise(float(np.linalg.norm(delta[:3, 3])))
             factors.append(gtsam.BetweenFactorPose3(keys[k - 1], keys[k], _pose3(delta), noise))
         for key, pose, factor in zip(keys, poses, factors, strict=True):
-            self._pending_factors.add(factor)
-            self._pending_slots.append(("fixed", len(self._fixed)))
-            self._fixed.append(factor)
+            self._add_fixed(factor)
             self._pending_values.insert(key, _pose3(pose))
         self._maps[map_index] = ids
 
@@ -247,10 +246,8 @@ class PoseGraph:
             raise ValueError(f"loop from submap {submap_id}, which is not in the pose graph")
         if int(map_index) not in self._maps:
             raise ValueError(f"loop into prior map {map_index}, which is not in the pose graph")
-        factor = self._map_loop_factor(submap_id, map_index, candidate_id, T_query_candidate, information)
-        self._pending_factors.add(factor)
-        self._pending_slots.append(("fixed", len(self._fixed)))
-        self._fixed.append(factor)
+        loop = self._map_loop_factor(submap_id, map_index, candidate_id, T_query_candidate, information)
+        self._add_fixed(loop)
 
     @staticmethod
     def _map_loop_factor(submap_id, map_index, candidate_id, T_query_candidate, information):

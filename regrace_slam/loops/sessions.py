@@ -137,9 +137,8 @@ class SessionLinker:
         agreeing = [c for c, kept in zip(items, keep, strict=True) if kept]
         newest = agreeing[-1]
         map_loop = None
-        if self.cfg.session_joint:
-            for cand in agreeing:
-                self._add_map(graph, cand.prior_index)
+        if self.cfg.session_joint:  # the others' maps join as they are accepted (below)
+            self._add_map(graph, newest.prior_index)
             map_loop = (newest.prior_index, newest.record.candidate, newest.record.transform)
         graph.place(newest.record.query, _query_pose(newest), newest.information, map_loop)
         self.placed_at = newest.record.query
@@ -152,18 +151,20 @@ class SessionLinker:
 
     def _accept(self, graph: PoseGraph, candidates: list[_Candidate], in_graph: bool = False) -> None:
         for cand in candidates:
-            if in_graph:
-                pass
-            elif self.cfg.session_joint:
-                self._add_map(graph, cand.prior_index)
-                graph.add_map_loop(
-                    cand.record.query, cand.prior_index, cand.record.candidate, cand.record.transform,
-                    cand.information,
-                )  # fmt: skip
-            else:
-                graph.add_pose_prior(cand.record.query, _query_pose(cand), cand.information)
+            if not in_graph:
+                self._add_loop(graph, cand)
             cand.record.accepted, cand.record.reason = True, "accepted"
             self._accepted.append(cand)
+
+    def _add_loop(self, graph: PoseGraph, cand: _Candidate) -> None:
+        """A verified cross-session loop into the graph: a pose prior where the prior map is held
+        fixed, a between-factor to its node where it is optimised too."""
+        if not self.cfg.session_joint:
+            graph.add_pose_prior(cand.record.query, _query_pose(cand), cand.information)
+            return
+        self._add_map(graph, cand.prior_index)
+        rec = cand.record
+        graph.add_map_loop(rec.query, cand.prior_index, rec.candidate, rec.transform, cand.information)
 
     def _add_map(self, graph: PoseGraph, k: int) -> None:
         """A prior map's submaps as nodes of the graph, for the joint optimisation (once per map)."""
