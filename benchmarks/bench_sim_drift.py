@@ -11,13 +11,15 @@ raw sweeps deskewed), scored against the route.
 
 A setting is NAME or NAME=KEY:VALUE,... over ``simulation`` (its keys are in docs/configuration.md).
 The route defaults to KITTI 00's ground truth in ../shared; ``--reuse`` keeps replicas already
-written. Prints KITTI t_err (%), r_err (deg/100 m) and ATE (m) per setting, and each one's ratio to
-the first setting's.
+written. Prints KITTI t_err (%), r_err (deg/100 m) and ATE (m) per setting, each one's ratio to
+the first setting's, and the share of the scans' points in each group of classes beside
+SemanticKITTI's published shares (what the scene is made of, which the simulator should match).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -72,16 +74,36 @@ def main() -> None:
         t_err, r_err = kitti_errors(est, gt, seq.calib)
         ate = ate_rmse(est, gt)
         points = np.mean([len(seq.frame(i).points) for i in range(0, len(seq), max(len(seq) // 20, 1))])
-        rows.append((name, values, t_err, r_err, ate))
+        shares = class_shares(json.loads((root / "world.json").read_text())["label_fractions"])
+        rows.append((name, values, t_err, r_err, ate, shares))
         print(f"[{name}] {values or 'defaults'}: {len(est)} scans, {points:.0f} points a scan, "
               f"t_err {t_err:.3f} %, r_err {r_err:.3f} deg/100 m, ATE {ate:.3f} m "
-              f"(simulated in {t_sim:.0f} s, odometry {t_odo:.0f} s)", flush=True)
+              f"(simulated in {t_sim:.0f} s, odometry {t_odo:.0f} s); points: "
+              + ", ".join(f"{k} {v:.3f}" for k, v in shares.items()), flush=True)
     base = rows[0]
-    print("\n| setting | t_err % | r_err deg/100 m | ATE m | t_err / first |")
-    print("|---|---|---|---|---|")
-    for name, values, t_err, r_err, ate in rows:
+    groups = " | ".join(GROUPS)
+    print(f"\n| setting | t_err % | r_err deg/100 m | ATE m | t_err / first | {groups} |")
+    print("|---|---|---|---|---|" + "---|" * len(GROUPS))
+    for name, values, t_err, r_err, ate, shares in rows:
         label = ", ".join(f"`{k}: {v:g}`" for k, v in values.items()) or name
-        print(f"| {label} | {t_err:.3f} | {r_err:.3f} | {ate:.3f} | {t_err / base[2]:.2f} |")
+        cells = " | ".join(f"{shares[g]:.3f}" for g in GROUPS)
+        print(f"| {label} | {t_err:.3f} | {r_err:.3f} | {ate:.3f} | {t_err / base[2]:.2f} | {cells} |")
+    ref = " | ".join(f"{SEMANTIC_KITTI[g]:.3f}" for g in GROUPS)
+    print(f"| SemanticKITTI 00-10 (published class shares) | | | | | {ref} |")
+
+
+# Share of a scan's points per group of SemanticKITTI classes (ids of DESIGN.md), and the published
+# shares over SemanticKITTI's sequences 00-10 (the `content` table of semantic-kitti.yaml in the
+# dataset's API: road 0.199, parking 0.015, sidewalk 0.144, other-ground 0.004, terrain 0.078,
+# building 0.133, fence 0.072, vegetation 0.267, trunk 0.006, car 0.041).
+GROUPS = {"ground": (40, 44, 48, 49, 60, 72), "building": (50,), "vegetation": (70,), "fence": (51,),
+          "trunk": (71,), "vehicles": (10, 18, 20, 252)}
+SEMANTIC_KITTI = {"ground": 0.439, "building": 0.133, "vegetation": 0.267, "fence": 0.072, "trunk": 0.006,
+                  "vehicles": 0.046}
+
+
+def class_shares(fractions: dict[str, float]) -> dict[str, float]:
+    return {g: sum(float(fractions.get(str(c), 0.0)) for c in ids) for g, ids in GROUPS.items()}
 
 
 if __name__ == "__main__":

@@ -430,6 +430,11 @@ class SimulationConfig(Section):
         description="share of facade area that is window glass (residential streets: 0.2-0.4): half of "
         "its hits return nothing, the rest come back from the room behind (0: no glass)",
     )
+    verge_planting: float = Field(
+        0.0, ge=0, le=1,
+        description="share of every street's frontage lined with hedges (70 %) and garden fences (30 %) at "
+        "the back of the sidewalk, where the plot is free ground (0: none, the city as drawn before)",
+    )
     sweep_compensation: float | None = Field(
         None, ge=0, le=1.5,
         description="scans as a recording compensated from its own motion estimate, as KITTI's are: the "

@@ -89,7 +89,7 @@ def build_scenario(
             raise InputError(trajectory_file, f"{len(poses_cam)} poses; a route needs at least 3")
         poses = velo_poses_from_camera(poses_cam, tr)
         plan = poses_plan(poses, period * np.arange(len(poses)), rng)
-        world = build_world(plan.roads, plan.bbox, rng)
+        world = build_world(plan.roads, plan.bbox, rng, verge_planting=cfg.verge_planting)
         traj = plan.trajectory
         lane = 3.0
         source = {"trajectory_file": trajectory_file.name, "calib_file": calib.name if calib else None}
@@ -98,7 +98,7 @@ def build_scenario(
         preset = _preset(route or cfg.route)
         tr = nominal_velo_to_cam()
         plan = grid_plan(preset, rng)
-        world = build_world(plan.roads, plan.bbox, rng)
+        world = build_world(plan.roads, plan.bbox, rng, verge_planting=cfg.verge_planting)
         traj = time_lane_path(plan.centreline, world.layout, preset.cruise_mps, rng, cfg.rate_hz)
         if max_scans is not None:
             traj = traj.truncated(max_scans)
@@ -133,6 +133,7 @@ def _describe(cfg: SimulationConfig, source: dict, world: World, triangles: int,
             "triangles": triangles,
             "objects": dict(sorted(world.counts.items())),
             "moving_vehicles": 0 if world.traffic is None else int(len(world.traffic.speed)),
+            "verge_planting": cfg.verge_planting,
         },
         "sensor": {
             "model": "HDL-64E (simulated)",
@@ -179,7 +180,7 @@ def build_sessions(
     rng = np.random.default_rng(cfg.seed)
     plan = grid_plan(preset, rng, sessions)
     later = [np.random.default_rng([cfg.seed, SESSION_SEED, k, 0]) for k in range(2, sessions + 1)]
-    world = build_world(plan.roads, plan.bbox, rng, later=later)
+    world = build_world(plan.roads, plan.bbox, rng, verge_planting=cfg.verge_planting, later=later)
     names = session_names(cfg.sequence, sessions)
     drives = []
     for k, lane_path in enumerate([plan.centreline, *plan.later], start=1):

@@ -342,7 +342,10 @@ class _Placer:
         k = max(int(length / 0.9), 2)
         t = np.linspace(0, 1, k)[:, None]
         pts = a + t * (b - a)
-        pts = pts[(self.layout.label_at(pts) == TERRAIN) & self.clear_of_street(pts, 1.3)]
+        self.hedge_at(pts[(self.layout.label_at(pts) == TERRAIN) & self.clear_of_street(pts, 1.3)], z)
+
+    def hedge_at(self, pts: np.ndarray, z: float) -> None:
+        """A hedge of overlapping leaf blobs, one every ~0.9 m, at ``pts`` (K, 2)."""
         k = len(pts)
         if k < 2:
             return
@@ -366,6 +369,35 @@ class _Placer:
         inst = np.repeat([self.new_instance("bush") for _ in range(len(xy))], k)
         self.b.add_blobs(centre, radii, VEGETATION, inst, np.repeat(self.rng.uniform(0.35, 0.6, len(xy)), k),
                          self.rng)
+
+    def verges(self, pts: np.ndarray, s: np.ndarray, t: np.ndarray, offset: float, share: float) -> None:
+        """Hedges and garden fences at the back of both sidewalks of a street (centreline ``pts``, arc
+        length ``s``, tangents ``t``; ``offset`` from the centreline), over ``share`` of its frontage,
+        wherever the plot is free ground: suburban streets like KITTI's are lined with them, and
+        they hide the ground and the plots behind them."""
+        for side in (1.0, -1.0):
+            q = self.rng.uniform(0.0, 3.0)
+            while q < s[-1] - 2.0:
+                run = self.rng.uniform(4.0, 14.0)
+                if self.rng.random() < share:
+                    along = np.arange(q, min(q + run, s[-1]), 0.9)
+                    xy, _, left = _at(pts, s, t, along)
+                    xy = xy + side * left * (offset + self.rng.uniform(0.4, 0.9))
+                    ok = self.is_free(xy) & self.clear_of_street(xy, 1.3)
+                    ok &= self.layout.label_at(xy) == TERRAIN
+                    # the longest stretch of free ground in this run
+                    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(np.int8), 0]))
+                    if len(edges):
+                        i = int(np.argmax(edges[1::2] - edges[::2]))
+                        xy = xy[edges[2 * i]:edges[2 * i + 1]]
+                        if len(xy) >= 3:
+                            z = float(self.layout.surface_at(xy[:1])[0])
+                            if self.rng.random() < 0.3:
+                                self.fence(xy[0], xy[-1], z)
+                            else:
+                                self.hedge_at(xy, z)
+                                self.occupy(xy)
+                q += run + self.rng.uniform(0.5, 3.0)
 
     def fence(self, a: np.ndarray, b: np.ndarray, z: float) -> None:
         """Posts and rails (open) or boards (solid) from ``a`` to ``b``."""
@@ -473,6 +505,7 @@ def build_world(
     ground_cell: float = 0.5,
     park_fraction: float = 0.12,
     infill_spacing: float = 9.0,
+    verge_planting: float = 0.0,
     traffic: Traffic | None = None,
     later: Sequence[np.random.Generator] = (),
 ) -> World:
@@ -583,6 +616,11 @@ def build_world(
                             else:  # a slot another session may find taken
                                 p.free_slots.append((*base, yaw, truck))
                     q += slot
+
+    if verge_planting > 0:  # draws nothing otherwise: the city is the one it always was
+        for road in roads:
+            pts, s, t = _frames(road.points)
+            p.verges(pts, s, t, road.edge + road.sidewalk, verge_planting)
 
     # Infill: trees scattered over the free plots behind the street fronts.
     x0, x1, y0, y1 = layout.extent

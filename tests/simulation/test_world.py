@@ -78,3 +78,21 @@ def test_same_seed_same_world_other_seed_other_world():
     c = build_scenario(SimulationConfig(seed=6), route="tiny")[0].mesh
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.semantic, b.semantic)
     assert a.vertices.shape != c.vertices.shape or not np.array_equal(a.vertices, c.vertices)
+
+
+def test_verge_planting_lines_the_streets_and_is_off_by_default():
+    """Off, the city is the one drawn without the setting; on, hedges and fences line the sidewalks'
+    backs, never on the carriageway, and the city holds more foliage near its streets."""
+    from regrace_slam.simulation.generate import build_scenario
+
+    plain = build_scenario(SimulationConfig(seed=5), route="tiny")[0]
+    off = build_scenario(SimulationConfig(seed=5, verge_planting=0.0), route="tiny")[0]
+    lined = build_scenario(SimulationConfig(seed=5, verge_planting=1.0), route="tiny")[0]
+    assert np.array_equal(plain.mesh.vertices, off.mesh.vertices)
+    assert lined.counts["hedge"] > 2 * plain.counts["hedge"]
+    assert lined.counts["fence"] > 2 * plain.counts["fence"]
+    leaves = _centroids(lined.mesh, 70)
+    assert len(leaves) > len(_centroids(plain.mesh, 70))
+    on_street = np.isin(lined.layout.label_at(leaves[:, :2]), (ROAD, PARKING))
+    low = leaves[:, 2] - lined.layout.height_at(leaves[:, :2]) < 2.5
+    assert not np.any(on_street & low)
