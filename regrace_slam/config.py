@@ -418,6 +418,9 @@ class SimulationConfig(Section):
     beam_range_bias_m: float = Field(0.01, ge=0, description="sigma of each beam's constant range offset")
     vertical_bias_deg: float = Field(0.205, description="mean error of the calibrated beam elevations")
     vertical_bias_spread_deg: float = Field(0.03, ge=0)
+    azimuth_bias_spread_deg: float = Field(
+        0.0, ge=0, description="beam-to-beam spread of the error in the beams' calibrated azimuth offsets "
+        "(each beam fires that much to the side of where its points are written)")
     dropout: float = Field(0.015, ge=0, lt=1, description="random loss of returns")
     foliage_depth_m: float = Field(
         0.5, ge=0,

@@ -37,7 +37,8 @@ def lidar_model(cfg: SimulationConfig) -> LidarModel:
         azimuth_steps=cfg.azimuth_steps, rate_hz=cfg.rate_hz, max_range_m=cfg.max_range_m,
         min_range_m=cfg.min_range_m, range_noise_m=cfg.range_noise_m, beam_range_bias_m=cfg.beam_range_bias_m,
         vertical_bias_deg=cfg.vertical_bias_deg, vertical_bias_spread_deg=cfg.vertical_bias_spread_deg,
-        dropout=cfg.dropout, foliage_depth_m=cfg.foliage_depth_m, glazing=cfg.glazing,
+        azimuth_bias_spread_deg=cfg.azimuth_bias_spread_deg, dropout=cfg.dropout,
+        foliage_depth_m=cfg.foliage_depth_m, glazing=cfg.glazing,
         sweep_compensation=cfg.sweep_compensation, sweep_compensation_spread=cfg.sweep_compensation_spread,
     )
 
@@ -140,8 +141,9 @@ def _describe(cfg: SimulationConfig, source: dict, world: World, triangles: int,
             "beams": 64,
             **{k: getattr(cfg, k) for k in (
                 "azimuth_steps", "rate_hz", "max_range_m", "min_range_m", "range_noise_m",
-                "beam_range_bias_m", "vertical_bias_deg", "vertical_bias_spread_deg", "dropout",
-                "foliage_depth_m", "glazing", "sweep_compensation", "sweep_compensation_spread")},
+                "beam_range_bias_m", "vertical_bias_deg", "vertical_bias_spread_deg",
+                "azimuth_bias_spread_deg", "dropout", "foliage_depth_m", "glazing", "sweep_compensation",
+                "sweep_compensation_spread")},
             "deskewed": cfg.sweep_compensation is not None,
         },
     }

@@ -42,6 +42,7 @@ class LidarModel:
     beam_range_bias_m: float = 0.01  # sigma of each beam's constant range offset
     vertical_bias_deg: float = 0.205  # mean error of the calibrated elevations
     vertical_bias_spread_deg: float = 0.03  # beam-to-beam spread of that error
+    azimuth_bias_spread_deg: float = 0.0  # beam-to-beam spread of the calibrated azimuth offsets' error
     dropout: float = 0.015  # random loss of returns
     detection_threshold: float = 0.012  # weakest return power (reflectivity * sqrt(cos) / (r / 50 m)^2)
     foliage_depth_m: float = 0.5  # mean depth inside foliage at which a return comes back
@@ -92,10 +93,12 @@ class LidarSimulator:
         # so the middle of the sweep (the scan's timestamp) looks straight ahead.
         self.sweep_fraction = (np.arange(a) + 0.5) / a
         azimuth = np.pi - 2 * np.pi * self.sweep_fraction
-        self.dir_true = self._directions(azimuth, nominal + bias).astype(np.float32)
-        self.dir_nominal = self._directions(azimuth, nominal).reshape(-1, 3).astype(np.float32)
         # The compensated share wanders smoothly (a few seconds) about its mean: a fixed sum of sines.
         self._wander = (rng.uniform(0.05, 0.4, 8), rng.uniform(0, 2 * np.pi, 8))
+        # Drawn last, so that the other errors of a seed stay what they were without it.
+        az_bias = np.deg2rad(model.azimuth_bias_spread_deg) * rng.standard_normal(64)
+        self.dir_true = self._directions(azimuth, nominal + bias, az_bias).astype(np.float32)
+        self.dir_nominal = self._directions(azimuth, nominal).reshape(-1, 3).astype(np.float32)
 
     def compensated_share(self, t: float) -> float:
         """The share of the sweep's motion that the recording removed from the scan at time ``t``."""
@@ -105,8 +108,10 @@ class LidarSimulator:
         return float(m.sweep_compensation + m.sweep_compensation_spread * wander)
 
     @staticmethod
-    def _directions(azimuth: np.ndarray, elevation: np.ndarray) -> np.ndarray:
+    def _directions(azimuth: np.ndarray, elevation: np.ndarray, azimuth_offset: np.ndarray | float = 0.0
+                    ) -> np.ndarray:
         az, el = np.meshgrid(azimuth, elevation, indexing="ij")  # (columns, beams)
+        az = az + azimuth_offset  # a beam's own offset (64,)
         return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
 
     def _cast(self, scene, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

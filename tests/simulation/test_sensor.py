@@ -45,6 +45,26 @@ def test_points_come_out_at_the_calibrated_beam_elevations(tiny_simulator):
     assert len(np.unique(np.abs(elevation[:, None] - nominal[None]).argmin(axis=1))) >= 60
 
 
+def test_each_beam_fires_off_its_calibrated_azimuth_by_its_own_error(tiny_scenario):
+    """``azimuth_bias_spread_deg`` turns each beam by an offset of its own, the same in every column,
+    while its points are still written along the calibrated azimuth; the seed's other errors stay."""
+    world = tiny_scenario[0]
+    base = SimulationConfig(seed=0)
+    plain = LidarSimulator(world, lidar_model(base), seed=0)
+    turned = LidarSimulator(world, lidar_model(base.model_copy(update={"azimuth_bias_spread_deg": 0.2})),
+                            seed=0)
+
+    def azimuth(d):
+        return np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+
+    shift = (azimuth(turned.dir_true) - azimuth(plain.dir_true) + 180.0) % 360.0 - 180.0  # (columns, beams)
+    assert np.allclose(shift, shift[:1], atol=2e-3)
+    assert 0.1 < np.std(shift[0]) < 0.35
+    assert np.allclose(turned.dir_true[..., 2], plain.dir_true[..., 2], atol=1e-6)
+    assert np.array_equal(turned.dir_nominal, plain.dir_nominal)
+    assert np.array_equal(turned.beam_range_bias, plain.beam_range_bias)
+
+
 def test_static_scan_lies_on_the_world_surfaces(tiny_scenario):
     """With the car at rest, no calibration error and no see-through surfaces, points mapped by the
     pose lie on the mesh."""
