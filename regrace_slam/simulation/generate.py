@@ -14,7 +14,14 @@ from regrace_slam.config import SimulationConfig
 from regrace_slam.errors import InputError
 from regrace_slam.io.kitti import read_calib, velo_poses_from_camera
 from regrace_slam.io.trajectory import read_kitti_poses
-from regrace_slam.simulation.routes import PRESETS, Preset, grid_plan, poses_plan, time_lane_path
+from regrace_slam.simulation.routes import (
+    PRESETS,
+    Preset,
+    grid_plan,
+    on_the_ground,
+    poses_plan,
+    time_lane_path,
+)
 from regrace_slam.simulation.sensor import LidarModel, LidarSimulator
 from regrace_slam.simulation.trajectory import Trajectory, revisit_statistics, session_overlap
 from regrace_slam.simulation.world import Traffic, World, build_world
@@ -91,7 +98,7 @@ def build_scenario(
         poses = velo_poses_from_camera(poses_cam, tr)
         plan = poses_plan(poses, period * np.arange(len(poses)), rng)
         world = build_world(plan.roads, plan.bbox, rng, verge_planting=cfg.verge_planting)
-        traj = plan.trajectory
+        traj = on_the_ground(plan.trajectory, world.layout)
         lane = 3.0
         source = {"trajectory_file": trajectory_file.name, "calib_file": calib.name if calib else None}
         per_km = 8.0

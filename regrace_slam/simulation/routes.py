@@ -267,6 +267,34 @@ def time_lane_path(lane_path: np.ndarray, layout: GroundLayout, cruise: float, r
     return Trajectory(t, poses, scan_times)
 
 
+def _clear_run(xy: np.ndarray, route: cKDTree, route_s: np.ndarray, junction_s: float,
+               clearance: float = 12.0, near_junction: float = 25.0) -> int:
+    """How many of a side street's samples ``xy`` (from its junction out) come before the first one
+    within ``clearance`` of the route away from the junction (more than ``near_junction`` along it)."""
+    for k, nbrs in enumerate(route.query_ball_point(xy, clearance)):
+        if np.any(np.abs(route_s[np.asarray(nbrs, dtype=np.int64)] - junction_s) > near_junction):
+            return k
+    return len(xy)
+
+
+def on_the_ground(traj: Trajectory, layout: GroundLayout, tolerance_m: float = 0.25,
+                  smooth_s: float = 0.2) -> Trajectory:
+    """``traj`` with its heights moved onto the city's ground where the two disagree by more than
+    ``tolerance_m``: a street is laid once, at the height of the route's first pass, and a later
+    pass may lie metres above or below it (KITTI's ground-truth heights disagree between passes),
+    which would put the sensor under the ground. Within the tolerance the trajectory is left exactly
+    as it is; the correction is smoothed over ``smooth_s`` of driving."""
+    key = traj.key_poses.copy()
+    wheel = key[:, :3, 3] - MOUNT_HEIGHT_M * key[:, :3, 2]
+    gap = layout.height_at(wheel[:, :2]) - wheel[:, 2]
+    dz = np.sign(gap) * np.maximum(np.abs(gap) - tolerance_m, 0.0)
+    if not dz.any():
+        return traj
+    step = np.median(np.diff(traj.key_times))
+    key[:, 2, 3] += ndimage.gaussian_filter1d(dz, smooth_s / max(step, 1e-6), mode="nearest")
+    return Trajectory(traj.key_times, key, traj.scan_times)
+
+
 def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -> RoutePlan:
     """Streets laid along a given trajectory (LiDAR frame poses), with side streets branching off."""
     # The car keeps to the right lane: the centreline runs 1.5 m to its left.
@@ -306,7 +334,12 @@ def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -
                 length = rng.uniform(40, 90)
                 q = np.linspace(0, length, int(length / 2) + 1)[:, None]
                 xy = pts[i, :2] + q * d
-                roads.append(street(np.c_[xy, np.full(len(xy), pts[i, 2])]))
+                # A side street is level with its junction: it ends before it meets another stretch
+                # of the route, which may lie at another height.
+                xy = xy[: _clear_run(xy, tree, s, s[i])]
+                road = street(np.c_[xy, np.full(len(xy), pts[i, 2])])
+                if len(xy) >= 10:
+                    roads.append(road)
     key_t, key_p = with_end_extrapolation(times, poses)
     traj = Trajectory(key_t, key_p, times.copy())
     bbox = _bbox(np.concatenate([r.points[:, :2] for r in roads]), 40.0)

@@ -119,3 +119,34 @@ def test_city_built_around_a_kitti_trajectory_keeps_its_ground_truth(tmp_path):
     np.testing.assert_allclose(read_kitti_poses(result.root / "poses.txt"),
                                read_kitti_poses(poses_file)[:4], atol=1e-7)
     assert len(seq) == 4 and seq.frame(3).points.shape[0] > 100_000
+
+
+def test_a_later_pass_at_another_height_drives_on_the_street_not_under_it(tmp_path):
+    """A pose file whose second lap climbs 3 m above its first (KITTI's ground-truth heights disagree
+    between passes): the street is laid once, and the car of the replica drives on it on both laps;
+    where the given heights agree with the street they are left as they are."""
+    from regrace_slam.io.kitti import camera_poses_from_velo
+    from regrace_slam.io.trajectory import write_kitti_poses
+    from regrace_slam.simulation.routes import MOUNT_HEIGHT_M
+    from regrace_slam.simulation.writer import nominal_velo_to_cam
+
+    n = 825  # a lap and three quarters of a 60 m circle at 8 m/s, 10 Hz
+    yaw = 8.0 * 0.1 * np.arange(n) / 60.0
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3], poses[:, 1, 3] = 60.0 * np.sin(yaw), 60.0 * (1.0 - np.cos(yaw))
+    poses[:, 2, 3] = MOUNT_HEIGHT_M + 3.0 * np.clip((yaw - 3 * np.pi) / 0.5 + 0.5, 0.0, 1.0)  # half-way round
+    c, s = np.cos(yaw), np.sin(yaw)
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
+    tr = nominal_velo_to_cam()
+    poses_file = tmp_path / "lap.txt"
+    write_kitti_poses(poses_file, camera_poses_from_velo(poses, tr))
+    world, traj, _, _ = build_scenario(SimulationConfig(seed=0, plot=False), trajectory_file=poses_file)
+    got = traj.scan_poses()
+    wheel = got[:, :3, 3] - MOUNT_HEIGHT_M * got[:, :3, 2]
+    gap = wheel[:, 2] - world.layout.height_at(wheel[:, :2])
+    assert np.abs(gap).max() < 0.5  # the given second lap is 3 m off its street
+    given = poses[:, 2, 3] - MOUNT_HEIGHT_M - world.layout.height_at(poses[:, :2, 3])
+    assert np.abs(given).max() > 2.5
+    moved = np.abs(got[:, 2, 3] - poses[:, 2, 3])
+    assert np.mean(moved < 1e-6) > 0.5  # where the given heights agree with the street, they stay
+    np.testing.assert_allclose(got[:, :2, 3], poses[:, :2, 3], atol=1e-6)
