@@ -24,15 +24,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_beam_elevation import KITTI, real_scans  # noqa: E402
+from bench_sim_drift import SEMANTIC_KITTI  # noqa: E402
 
 from regrace_slam.config import ObjectConfig, SimulationConfig  # noqa: E402
 from regrace_slam.io.kitti import read_bin  # noqa: E402
 from regrace_slam.objects.labelfree import ground_height  # noqa: E402
 from regrace_slam.simulation.generate import build_scenario, lidar_model  # noqa: E402
 from regrace_slam.simulation.sensor import LidarSimulator  # noqa: E402
-
-# SemanticKITTI's published shares of all points, sequences 00-10 (`content` of semantic-kitti.yaml).
-SEMANTIC_KITTI = {"vegetation": 0.267, "fence": 0.072}
 
 
 def geometric_shares(points: np.ndarray, near_m: float, low_m: float) -> np.ndarray:
@@ -55,8 +53,9 @@ def main() -> None:
     if not scans:
         sys.exit(f"no real scans under {KITTI / 'real'}")
     frames = [f for f, _ in scans]
-    real = np.array([geometric_shares(read_bin(p), args.near_m, args.low_m) for _, p in scans])
-    counts = [len(read_bin(p)) for _, p in scans]
+    real_points = [read_bin(p) for _, p in scans]
+    real = np.array([geometric_shares(pts, args.near_m, args.low_m) for pts in real_points])
+    counts = [len(pts) for pts in real_points]
     print(f"| {len(frames)} frames of KITTI 00 | points a scan | ground "
           f"| near (< {args.near_m:g} m), low (< {args.low_m:g} m) | the rest | vegetation "
           "(labels) | fence (labels) |")

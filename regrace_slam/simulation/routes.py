@@ -267,6 +267,11 @@ def time_lane_path(lane_path: np.ndarray, layout: GroundLayout, cruise: float, r
     return Trajectory(t, poses, scan_times)
 
 
+def wheel_points(poses: np.ndarray) -> np.ndarray:
+    """(N, 3) the point on the road under each sensor pose (N, 4, 4)."""
+    return poses[:, :3, 3] - MOUNT_HEIGHT_M * poses[:, :3, 2]
+
+
 def _clear_run(xy: np.ndarray, route: cKDTree, route_s: np.ndarray, junction_s: float,
                clearance: float = 12.0, near_junction: float = 25.0) -> int:
     """How many of a side street's samples ``xy`` (from its junction out) come before the first one
@@ -285,7 +290,7 @@ def on_the_ground(traj: Trajectory, layout: GroundLayout, tolerance_m: float = 0
     which would put the sensor under the ground. Within the tolerance the trajectory is left exactly
     as it is; the correction is smoothed over ``smooth_s`` of driving."""
     key = traj.key_poses.copy()
-    wheel = key[:, :3, 3] - MOUNT_HEIGHT_M * key[:, :3, 2]
+    wheel = wheel_points(key)
     gap = layout.height_at(wheel[:, :2]) - wheel[:, 2]
     dz = np.sign(gap) * np.maximum(np.abs(gap) - tolerance_m, 0.0)
     if not dz.any():
@@ -298,7 +303,7 @@ def on_the_ground(traj: Trajectory, layout: GroundLayout, tolerance_m: float = 0
 def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -> RoutePlan:
     """Streets laid along a given trajectory (LiDAR frame poses), with side streets branching off."""
     # The car keeps to the right lane: the centreline runs 1.5 m to its left.
-    ground = poses[:, :3, 3] - MOUNT_HEIGHT_M * poses[:, :3, 2] + LANE_OFFSET_M * poses[:, :3, 1]
+    ground = wheel_points(poses) + LANE_OFFSET_M * poses[:, :3, 1]
     # The streets go on beyond the ends of the route (and a route that hardly moves still has one).
     head, tail = poses[0, :3, 0] * [1, 1, 0], poses[-1, :3, 0] * [1, 1, 0]
     ground = np.concatenate([ground[:1] - 40.0 * head, ground, ground[-1:] + 40.0 * tail])
@@ -337,8 +342,8 @@ def poses_plan(poses: np.ndarray, times: np.ndarray, rng: np.random.Generator) -
                 # A side street is level with its junction: it ends before it meets another stretch
                 # of the route, which may lie at another height.
                 xy = xy[: _clear_run(xy, tree, s, s[i])]
-                road = street(np.c_[xy, np.full(len(xy), pts[i, 2])])
-                if len(xy) >= 10:
+                road = street(np.c_[xy, np.full(len(xy), pts[i, 2])])  # drawn either way: the
+                if len(xy) >= 10:  # later streets' draws do not depend on this one's length
                     roads.append(road)
     key_t, key_p = with_end_extrapolation(times, poses)
     traj = Trajectory(key_t, key_p, times.copy())

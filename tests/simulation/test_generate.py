@@ -127,7 +127,7 @@ def test_a_later_pass_at_another_height_drives_on_the_street_not_under_it(tmp_pa
     where the given heights agree with the street they are left as they are."""
     from regrace_slam.io.kitti import camera_poses_from_velo
     from regrace_slam.io.trajectory import write_kitti_poses
-    from regrace_slam.simulation.routes import MOUNT_HEIGHT_M
+    from regrace_slam.simulation.routes import MOUNT_HEIGHT_M, wheel_points
     from regrace_slam.simulation.writer import nominal_velo_to_cam
 
     n = 825  # a lap and three quarters of a 60 m circle at 8 m/s, 10 Hz
@@ -142,7 +142,7 @@ def test_a_later_pass_at_another_height_drives_on_the_street_not_under_it(tmp_pa
     write_kitti_poses(poses_file, camera_poses_from_velo(poses, tr))
     world, traj, _, _ = build_scenario(SimulationConfig(seed=0, plot=False), trajectory_file=poses_file)
     got = traj.scan_poses()
-    wheel = got[:, :3, 3] - MOUNT_HEIGHT_M * got[:, :3, 2]
+    wheel = wheel_points(got)
     gap = wheel[:, 2] - world.layout.height_at(wheel[:, :2])
     assert np.abs(gap).max() < 0.5  # the given second lap is 3 m off its street
     given = poses[:, 2, 3] - MOUNT_HEIGHT_M - world.layout.height_at(poses[:, :2, 3])
