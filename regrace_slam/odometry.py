@@ -4,6 +4,7 @@ second run, or a resumed one, does not recompute what it already has."""
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
@@ -129,11 +130,28 @@ def for_sequence(cfg: OdometryConfig, sequence) -> OdometryConfig:
     return cfg.model_copy(update={"deskew": deskew})
 
 
+def scan_files_signature(sequence, n_scans: int) -> str | None:
+    """Name, size and modification time of each scan file read: a sequence simulated or copied
+    again into the same folder has other scans there, and a cache computed from the old ones must
+    not stand in for them. None for a sequence without files (a bag's messages)."""
+    files = list(getattr(sequence, "scan_files", None) or [])[:n_scans]
+    if not files:
+        return None
+    h = hashlib.sha256()
+    for f in files:
+        st = os.stat(f)
+        h.update(f"{Path(f).name}:{st.st_size}:{st.st_mtime_ns};".encode())
+    return h.hexdigest()
+
+
 def odometry_fingerprint(cfg: OdometryConfig, sequence, n_scans: int, external=None) -> str:
-    """Identifies what a cache was computed from, so a changed config or sequence (or the correction
-    applied to its scans as they are read) invalidates it; ``external`` poses (odometry from
-    elsewhere) stand in for KISS-ICP's and are part of it."""
+    """Identifies what a cache was computed from, so a changed config or sequence (its scan files,
+    or the correction applied to its scans as they are read) invalidates it; ``external`` poses
+    (odometry from elsewhere) stand in for KISS-ICP's and are part of it."""
     content = {}
+    scans = scan_files_signature(sequence, n_scans)
+    if scans is not None:
+        content["scan_files"] = scans
     if external is not None:
         poses = np.ascontiguousarray(np.asarray(external, dtype=np.float64)[:n_scans])
         content["external"] = hashlib.sha256(poses.tobytes()).hexdigest()

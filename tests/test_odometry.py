@@ -3,6 +3,8 @@ on-disk cache."""
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -45,6 +47,23 @@ def test_cache_is_reused_and_invalidated(tmp_path, simulated_dir):
     # Another configuration does not use it.
     other = run_odometry(seq, OdometryConfig(max_range=80.0), cache_dir=tmp_path / "run")
     assert np.abs(other[:, 0, 3] - poisoned[:, 0, 3]).max() > 50
+
+
+def test_scans_written_again_into_the_same_folder_do_not_reuse_the_cache(tmp_path, simulated_dir):
+    """A sequence simulated or copied again in place (same folder, same number of scans) is other
+    data: the poses cached from the old scans must not stand in for the new ones."""
+    root = simulated_sequence(tmp_path / "data", [0, 1, 2], simulated_dir)
+    seq = KittiSequence(root)
+    cfg = OdometryConfig()
+    first = run_odometry(seq, cfg, cache_dir=tmp_path / "run")
+    poisoned = first.copy()
+    poisoned[:, 0, 3] += 100.0
+    OdometryCache(tmp_path / "run", odometry_fingerprint(cfg, seq, 3)).save(poisoned)
+    for sub, suffix in (("velodyne", ".bin"), ("labels", ".label")):
+        (root / sub / f"000002{suffix}").unlink()
+        shutil.copyfile(simulated_dir / sub / f"000003{suffix}", root / sub / f"000002{suffix}")
+    again = run_odometry(KittiSequence(root), cfg, cache_dir=tmp_path / "run")
+    assert np.abs(again[:, 0, 3] - poisoned[:, 0, 3]).max() > 50
 
 
 def test_resumes_from_a_cached_prefix(tmp_path, simulated_dir):

@@ -16,7 +16,7 @@ import platform
 import resource
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +26,7 @@ from regrace_slam.errors import InputError
 
 KINDS = ("slam", "place_recognition", "registration")
 RECORD = "task.json"
+STARTED = "task_started.json"  # the key of the task computing in the folder, written as it starts
 FORMAT_VERSION = 1
 
 # A SLAM run keeps two cores busy (a reader, KISS-ICP and the loop stages, each a process); the
@@ -138,6 +139,16 @@ def task_memory_gb(kind: str, scans: int, cfg: Config) -> float:
     return BASE_MEMORY_GB[kind] + scans * OBJECTS_PER_SUBMAP * per_object / 2**30
 
 
+def _started_key(path: Path) -> str | None:
+    """The key of the task last started in a folder (None when none was)."""
+    import json
+
+    try:
+        return json.loads(path.read_text()).get("key")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def read_record(task: Task) -> dict | None:
     """The task's record when it was written from the same inputs (same key), else None."""
     import json
@@ -239,8 +250,13 @@ def run_task(task: Task) -> dict:
     cpus = task_cpus(1)
     output_folder(task.folder)
     (task.folder / RECORD).unlink(missing_ok=True)
+    # A SLAM run continues from the caches of an interrupted one only when that one had the same
+    # inputs: a folder left by other inputs (another replica, configuration or weights) starts afresh.
+    started = task.folder / STARTED
+    resume = task.resume and _started_key(started) == task.key
+    write_json(started, {"key": task.key})
     cfg = configured(task.options.config_file, task.options.weights, task.options.preset)
-    result, extra = _WORK[task.kind](task, cfg, cpus)
+    result, extra = _WORK[task.kind](replace(task, resume=resume), cfg, cpus)
     record = {
         "format_version": FORMAT_VERSION,
         "key": task.key,

@@ -295,3 +295,28 @@ def test_command_names_each_failure_and_exits_1(tmp_path, small_model, monkeypat
     report = json.loads((out / "benchmark.json").read_text())
     assert report["tasks"] == {"computed": 0, "reused": 0, "failed": 3}
     assert "## Failed tasks" in (out / "benchmark.md").read_text()
+
+
+def test_a_slam_task_resumes_only_the_caches_of_a_run_with_its_inputs(tmp_path, monkeypatch):
+    """--resume continues an interrupted SLAM task from its caches; a folder an interrupted task
+    of other inputs left behind (another replica simulated in place, other settings) starts afresh."""
+    import regrace_slam.evaluation.benchmark as bench
+
+    seen = []
+
+    def interrupted(task, cfg, cpus):
+        seen.append(task.resume)
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(bench._WORK, "slam", interrupted)
+    options = bench.BenchmarkOptions()
+
+    def attempt(key: str) -> None:
+        task = bench.Task("00", "slam", tmp_path / "seq", tmp_path / "out", options, key, resume=True)
+        with pytest.raises(KeyboardInterrupt):
+            bench.run_task(task)
+
+    attempt("old inputs")  # nothing started there before: a fresh run
+    attempt("old inputs")  # the same inputs interrupted before: continue
+    attempt("new inputs")  # another task's leftovers: start afresh
+    assert seen == [False, True, False]
