@@ -4,7 +4,6 @@ second run, or a resumed one, does not recompute what it already has."""
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,7 @@ import numpy as np
 from regrace_slam.config import OdometryConfig, decide_deskew
 from regrace_slam.geometry import deskew_points, kept_offsets, snap_pose
 from regrace_slam.io.kitti import Frame
-from regrace_slam.io.store import fingerprint, load_arrays, save_arrays
+from regrace_slam.io.store import files_signature, fingerprint, load_arrays, save_arrays
 
 
 def kiss_config(cfg: OdometryConfig):
@@ -130,26 +129,13 @@ def for_sequence(cfg: OdometryConfig, sequence) -> OdometryConfig:
     return cfg.model_copy(update={"deskew": deskew})
 
 
-def scan_files_signature(sequence, n_scans: int) -> str | None:
-    """Name, size and modification time of each scan file read: a sequence simulated or copied
-    again into the same folder has other scans there, and a cache computed from the old ones must
-    not stand in for them. None for a sequence without files (a bag's messages)."""
-    files = list(getattr(sequence, "scan_files", None) or [])[:n_scans]
-    if not files:
-        return None
-    h = hashlib.sha256()
-    for f in files:
-        st = os.stat(f)
-        h.update(f"{Path(f).name}:{st.st_size}:{st.st_mtime_ns};".encode())
-    return h.hexdigest()
-
-
 def odometry_fingerprint(cfg: OdometryConfig, sequence, n_scans: int, external=None) -> str:
     """Identifies what a cache was computed from, so a changed config or sequence (its scan files,
     or the correction applied to its scans as they are read) invalidates it; ``external`` poses
     (odometry from elsewhere) stand in for KISS-ICP's and are part of it."""
     content = {}
-    scans = scan_files_signature(sequence, n_scans)
+    # Scans written again into the same folder are other data (None: a bag's messages, no files).
+    scans = files_signature(list(getattr(sequence, "scan_files", None) or [])[:n_scans])
     if scans is not None:
         content["scan_files"] = scans
     if external is not None:

@@ -87,7 +87,9 @@ def _file_digest(path: Path) -> str:
 
 
 def _sequence_signature(seq_dir: Path) -> dict:
-    """What identifies a sequence's content cheaply: its scans and its ground-truth files."""
+    """What identifies a sequence's content cheaply: its scan files and its ground-truth files."""
+    from regrace_slam.io.store import files_signature
+
     scans = sorted((seq_dir / "velodyne").glob("*.bin")) if (seq_dir / "velodyne").is_dir() else []
     files = {}
     for f in (
@@ -102,7 +104,7 @@ def _sequence_signature(seq_dir: Path) -> dict:
     return {
         "path": str(seq_dir),
         "scans": len(scans),
-        "last_scan": [scans[-1].name, scans[-1].stat().st_size] if scans else None,
+        "scan_files": files_signature(scans),
         "labels": (seq_dir / "labels").is_dir(),
         "files": files,
     }
@@ -139,26 +141,21 @@ def task_memory_gb(kind: str, scans: int, cfg: Config) -> float:
     return BASE_MEMORY_GB[kind] + scans * OBJECTS_PER_SUBMAP * per_object / 2**30
 
 
-def _started_key(path: Path) -> str | None:
-    """The key of the task last started in a folder (None when none was)."""
+def _read_object(path: Path) -> dict:
+    """The JSON object in ``path``; empty when the file is missing, damaged or holds no object."""
     import json
 
     try:
-        return json.loads(path.read_text()).get("key")
-    except (OSError, ValueError, AttributeError):
-        return None
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
 
 
 def read_record(task: Task) -> dict | None:
     """The task's record when it was written from the same inputs (same key), else None."""
-    import json
-
-    path = task.folder / RECORD
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(record, dict) or record.get("key") != task.key or "result" not in record:
+    record = _read_object(task.folder / RECORD)
+    if record.get("key") != task.key or "result" not in record:
         return None
     return record
 
@@ -253,7 +250,7 @@ def run_task(task: Task) -> dict:
     # A SLAM run continues from the caches of an interrupted one only when that one had the same
     # inputs: a folder left by other inputs (another replica, configuration or weights) starts afresh.
     started = task.folder / STARTED
-    resume = task.resume and _started_key(started) == task.key
+    resume = task.resume and _read_object(started).get("key") == task.key
     write_json(started, {"key": task.key})
     cfg = configured(task.options.config_file, task.options.weights, task.options.preset)
     result, extra = _WORK[task.kind](replace(task, resume=resume), cfg, cpus)

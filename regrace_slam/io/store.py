@@ -32,6 +32,18 @@ def fingerprint(payload: object, length: int = 16) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 
 
+def files_signature(paths) -> str | None:
+    """Name, size and modification time of each file, as one digest: files written again (a sequence
+    simulated or copied again into the same folder) give another one. None for no files."""
+    h = hashlib.sha256()
+    count = 0
+    for path in paths:
+        st = Path(path).stat()
+        h.update(f"{Path(path).name}:{st.st_size}:{st.st_mtime_ns};".encode())
+        count += 1
+    return h.hexdigest()[:16] if count else None
+
+
 def save_arrays(path: str | Path, key: str, arrays: dict[str, np.ndarray], compress: bool = False) -> None:
     """Write ``arrays`` to ``path`` tagged with the fingerprint ``key``."""
     bad = [name for name in arrays if name in _META]
