@@ -15,10 +15,11 @@ tan(elevation)^2 / height), so the figure is the beams' error as the road sees i
 included. The simulator's scans, whose beam errors are known, are measured the same way: the column
 "beams' own" should find the spread that was set. ``--half-width 3.5 --min-range 4`` takes the whole
 carriageway: the real road's cross-fall (camber, gutters), which is at the same place in every scan
-because the car keeps to its lane, then passes for a beam error, and the simulator's flat streets
-show none of it.
+because the car keeps to its lane, then passes for a beam error; ``--crossfall`` simulates the
+streets with that cross-fall (``simulation.road_crossfall_pct``, several values: one world each).
 
     python benchmarks/bench_beam_elevation.py [--spreads 0,0.03,0.06,0.1] [--sensor-seeds 3]
+        [--crossfall 0,2.5] [--half-width 3.5 --min-range 4]
 
 Rings: KITTI stores a scan ring by ring (top beam first), each ring one turn of azimuth, so a ring
 ends where the azimuth wraps; the simulator's points lie exactly on the nominal elevations.
@@ -129,6 +130,7 @@ def main() -> None:
     ap.add_argument("--sensor-seeds", type=int, default=3, help="draws of the beams' errors per setting")
     ap.add_argument("--half-width", type=float, default=1.5, help="road patch: metres either side")
     ap.add_argument("--min-range", type=float, default=5.0, help="road patch: nearest horizontal distance")
+    ap.add_argument("--crossfall", default="0", help="road_crossfall_pct values (one world each)")
     args = ap.parse_args()
     scans = real_scans()
     if not scans:
@@ -146,25 +148,26 @@ def main() -> None:
           f"({fig['rings']} rings seen in at least half of the scans)")
 
     frames = [f for f, _ in scans]
-    base = SimulationConfig(traffic=False, plot=False)
-    world, traj, _, _ = build_scenario(base, trajectory_file=KITTI / "poses" / "00.txt",
-                                       calib_file=KITTI / "calib" / "00.txt", max_scans=max(frames) + 1)
-    print("| simulated vertical_bias_spread_deg | in a scan | beams' own (measured) | place's |")
-    print("|---|---|---|---|")
-    for spread in (float(v) for v in args.spreads.split(",")):
-        cfg = base.model_copy(update={"vertical_bias_spread_deg": spread})
-        figs = []
-        for seed in range(args.sensor_seeds):
-            sim = LidarSimulator(world, lidar_model(cfg), seed=seed)
-            per_scan = []
-            for frame in frames:
-                pts, _ = sim.scan(traj, frame)
-                per_scan.append(ring_errors(pts, nominal_rings(pts), args.half_width, args.min_range))
-            figs.append(split_spread(per_scan))
-        print(f"| {spread:.3f} | {np.mean([f['per_scan'] for f in figs]):.4f} | "
-              f"{np.mean([f['beam'] for f in figs]):.4f} | {np.mean([f['place'] for f in figs]):.4f} |",
-              flush=True)
-
+    print("| simulated road_crossfall_pct | vertical_bias_spread_deg | in a scan | beams' own (measured) "
+          "| place's |")
+    print("|---|---|---|---|---|")
+    for crossfall in (float(v) for v in args.crossfall.split(",")):
+        base = SimulationConfig(traffic=False, plot=False, road_crossfall_pct=crossfall)
+        world, traj, _, _ = build_scenario(base, trajectory_file=KITTI / "poses" / "00.txt",
+                                           calib_file=KITTI / "calib" / "00.txt", max_scans=max(frames) + 1)
+        for spread in (float(v) for v in args.spreads.split(",")):
+            cfg = base.model_copy(update={"vertical_bias_spread_deg": spread})
+            figs = []
+            for seed in range(args.sensor_seeds):
+                sim = LidarSimulator(world, lidar_model(cfg), seed=seed)
+                per_scan = []
+                for frame in frames:
+                    pts, _ = sim.scan(traj, frame)
+                    per_scan.append(ring_errors(pts, nominal_rings(pts), args.half_width, args.min_range))
+                figs.append(split_spread(per_scan))
+            print(f"| {crossfall:g} | {spread:.3f} | {np.mean([f['per_scan'] for f in figs]):.4f} | "
+                  f"{np.mean([f['beam'] for f in figs]):.4f} | {np.mean([f['place'] for f in figs]):.4f} |",
+                  flush=True)
 
 if __name__ == "__main__":
     main()

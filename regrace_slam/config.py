@@ -438,6 +438,12 @@ class SimulationConfig(Section):
         description="share of every street's frontage lined with hedges (70 %) and garden fences (30 %) at "
         "the back of the sidewalk, where the plot is free ground (0: none, the city as drawn before)",
     )
+    road_crossfall_pct: float = Field(
+        0.0, ge=0, le=8,
+        description="slope (%) at which every street falls from the crown on its centreline to the "
+        "gutters, and the sidewalks rise again towards the plots (urban streets: 2-2.5 %; 0: flat "
+        "across, the city as drawn before)",
+    )
     sweep_compensation: float | None = Field(
         None, ge=0, le=1.5,
         description="scans as a recording compensated from its own motion estimate, as KITTI's are: the "

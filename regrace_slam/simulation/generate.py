@@ -97,7 +97,7 @@ def build_scenario(
             raise InputError(trajectory_file, f"{len(poses_cam)} poses; a route needs at least 3")
         poses = velo_poses_from_camera(poses_cam, tr)
         plan = poses_plan(poses, period * np.arange(len(poses)), rng)
-        world = build_world(plan.roads, plan.bbox, rng, verge_planting=cfg.verge_planting)
+        world = build_world(plan.roads, plan.bbox, rng, **_street_settings(cfg))
         traj = on_the_ground(plan.trajectory, world.layout)
         lane = 3.0
         source = {"trajectory_file": trajectory_file.name, "calib_file": calib.name if calib else None}
@@ -106,7 +106,7 @@ def build_scenario(
         preset = _preset(route or cfg.route)
         tr = nominal_velo_to_cam()
         plan = grid_plan(preset, rng)
-        world = build_world(plan.roads, plan.bbox, rng, verge_planting=cfg.verge_planting)
+        world = build_world(plan.roads, plan.bbox, rng, **_street_settings(cfg))
         traj = time_lane_path(plan.centreline, world.layout, preset.cruise_mps, rng, cfg.rate_hz)
         if max_scans is not None:
             traj = traj.truncated(max_scans)
@@ -116,6 +116,11 @@ def build_scenario(
     if cfg.traffic:
         world.traffic = oncoming_traffic(traj, lane, per_km, rng)
     return world, traj, tr, _describe(cfg, source, world, world.mesh.n_triangles, traj)
+
+
+def _street_settings(cfg: SimulationConfig) -> dict:
+    """The settings of ``build_world`` that ``simulation`` sets."""
+    return {"verge_planting": cfg.verge_planting, "crossfall": cfg.road_crossfall_pct / 100.0}
 
 
 def _preset(name: str) -> Preset:
@@ -142,6 +147,7 @@ def _describe(cfg: SimulationConfig, source: dict, world: World, triangles: int,
             "objects": dict(sorted(world.counts.items())),
             "moving_vehicles": 0 if world.traffic is None else int(len(world.traffic.speed)),
             "verge_planting": cfg.verge_planting,
+            "road_crossfall_pct": cfg.road_crossfall_pct,
         },
         "sensor": {
             "model": "HDL-64E (simulated)",
@@ -189,7 +195,7 @@ def build_sessions(
     rng = np.random.default_rng(cfg.seed)
     plan = grid_plan(preset, rng, sessions)
     later = [np.random.default_rng([cfg.seed, SESSION_SEED, k, 0]) for k in range(2, sessions + 1)]
-    world = build_world(plan.roads, plan.bbox, rng, verge_planting=cfg.verge_planting, later=later)
+    world = build_world(plan.roads, plan.bbox, rng, **_street_settings(cfg), later=later)
     names = session_names(cfg.sequence, sessions)
     drives = []
     for k, lane_path in enumerate([plan.centreline, *plan.later], start=1):

@@ -113,8 +113,13 @@ def build_layout(
     rng: np.random.Generator,
     cell: float = 0.25,
     height_cell: float = 1.0,
+    crossfall: float = 0.0,
 ) -> GroundLayout:
-    """Rasterize ``roads`` into ground classes over ``bbox`` (xmin, xmax, ymin, ymax)."""
+    """Rasterize ``roads`` into ground classes over ``bbox`` (xmin, xmax, ymin, ymax).
+
+    ``crossfall``: the slope (rise over run) at which a street's surface falls from the crown on its
+    centreline to the gutters at the edges of its paved width, and rises again across the sidewalks
+    towards the plots (both drain to the gutter); 0 leaves every street flat across."""
     x0, x1, y0, y1 = bbox
     origin = np.array([x0, y0], dtype=np.float64)
     w = int(np.ceil((x1 - x0) / cell))
@@ -166,6 +171,16 @@ def build_layout(
     hshape = (int(np.ceil((y1 - y0) / height_cell)), int(np.ceil((x1 - x0) / height_cell)))
     near_h, _ = nearest_sample(height_cell, hshape)
     height = ndimage.gaussian_filter(pts[near_h, 2].astype(np.float64), sigma=4.0 / height_cell)
+    if crossfall > 0:
+        # From each height cell's centre to the centreline sample found for it (not the raster
+        # distance, whose 1 m steps would show as ridges across the street).
+        jj, ii = np.meshgrid(np.arange(hshape[1]), np.arange(hshape[0]))
+        centre = origin + (np.stack([jj, ii], -1) + 0.5) * height_cell
+        dist_h = np.linalg.norm(centre - pts[near_h, :2], axis=-1)
+        road_h = owner[near_h]
+        edge_h = np.array([r.edge for r in roads])[road_h]
+        side_h = np.array([r.sidewalk for r in roads])[road_h]
+        height -= crossfall * (np.minimum(dist_h, edge_h) - np.clip(dist_h - edge_h, 0.0, side_h))
     return GroundLayout(
         origin=origin, cell=cell, label=label, reflectivity=np.clip(refl, 0.02, 1.0),
         road_index=road_index, offset=offset, height_origin=origin + 0.5 * height_cell,

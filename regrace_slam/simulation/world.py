@@ -506,6 +506,7 @@ def build_world(
     park_fraction: float = 0.12,
     infill_spacing: float = 9.0,
     verge_planting: float = 0.0,
+    crossfall: float = 0.0,
     traffic: Traffic | None = None,
     later: Sequence[np.random.Generator] = (),
 ) -> World:
@@ -514,7 +515,7 @@ def build_world(
     ``later``: one generator per later session, each to park, move and remove vehicles and to place
     pedestrians anew; the world then keeps its static mesh and every session's movables apart
     (``World.session``). Without it, the world is drawn exactly as it always was."""
-    layout = build_layout(roads, bbox, rng)
+    layout = build_layout(roads, bbox, rng, crossfall=crossfall)
     p = _Placer(layout, rng, defer_movables=bool(later))
     street_trees: list[np.ndarray] = []
 

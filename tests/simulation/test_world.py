@@ -96,3 +96,28 @@ def test_verge_planting_lines_the_streets_and_is_off_by_default():
     on_street = np.isin(lined.layout.label_at(leaves[:, :2]), (ROAD, PARKING))
     low = leaves[:, 2] - lined.layout.height_at(leaves[:, :2]) < 2.5
     assert not np.any(on_street & low)
+
+
+def test_road_crossfall_tilts_the_lane_and_the_car_and_is_off_by_default():
+    """Off, the city is the one drawn without the setting; on, the car's lane falls towards the
+    gutter at the set slope, and the car, which follows its road, rolls with it."""
+    from regrace_slam.simulation.generate import build_scenario
+
+    plain = build_scenario(SimulationConfig(seed=5), route="tiny")
+    off = build_scenario(SimulationConfig(seed=5, road_crossfall_pct=0.0), route="tiny")
+    sloped = build_scenario(SimulationConfig(seed=5, road_crossfall_pct=2.5), route="tiny")
+    assert np.array_equal(plain[0].mesh.vertices, off[0].mesh.vertices)
+
+    def lane_slope_and_roll(scenario):
+        world, traj = scenario[0], scenario[1]
+        poses = traj.scan_poses()
+        centre, left = poses[:, :2, 3], poses[:, :2, 1]
+        rise = world.layout.surface_at(centre + 0.8 * left) - world.layout.surface_at(centre - 0.8 * left)
+        roll = np.arcsin(np.clip(poses[:, 2, 1], -1, 1))  # the car's left axis, tilted up
+        return np.median(rise / 1.6), np.degrees(np.median(roll))
+
+    flat_slope, flat_roll = lane_slope_and_roll(plain)
+    slope, roll = lane_slope_and_roll(sloped)
+    assert abs(flat_slope) < 0.003
+    assert abs(slope - 0.025) < 0.004  # uphill towards the crown, on the car's left
+    assert abs((roll - flat_roll) - np.degrees(np.arctan(0.025))) < 0.3
