@@ -433,6 +433,12 @@ class SimulationConfig(Section):
         description="share of facade area that is window glass (residential streets: 0.2-0.4): half of "
         "its hits return nothing, the rest come back from the room behind (0: no glass)",
     )
+    beam_divergence_mrad: float = Field(
+        0.0, ge=0, le=10,
+        description="full width of each beam's footprint (mrad; the HDL-64E's is about 2): where it "
+        "straddles a depth edge, echoes within a pulse length blend into a range between the surfaces, "
+        "farther apart the stronger one returns (0: rays, the scans as before)",
+    )
     verge_planting: float = Field(
         0.0, ge=0, le=1,
         description="share of every street's frontage lined with hedges (70 %) and garden fences (30 %) at "

@@ -6,7 +6,8 @@ from the calibrated ones by ~0.2 deg (so points come out slightly low, as in KIT
 has a small range offset, ranges carry 2 cm noise, and weak returns (dark, far, grazing) drop out.
 Two kinds of surface give returns that no two sweeps repeat: foliage, where a beam stops at whatever
 leaf its footprint meets inside the crown, and window glass, which most of the beam passes through
-(to a room behind it, or to nothing the sensor detects)."""
+(to a room behind it, or to nothing the sensor detects). A beam with a footprint (``beam_divergence_mrad``)
+that straddles a depth edge returns a blend of both surfaces' echoes, or the stronger one's range."""
 
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ WINDOW_BAY_M = 2.6  # facade width per window
 GLASS_NO_RETURN = 0.5  # glass hits with nothing detected (specular reflection, a dark room)
 ROOM_DEPTH_M = (0.5, 5.0)  # where the rest come back from behind the glass
 NOISE_STREAM = 0x5E55  # marks the noise seeds of a later session's scans
+DEPTH_EDGE_M = 0.1  # neighbouring hits nearer each other's plane are one surface (mean range: the centre's)
+ECHO_MERGE_M = 1.0  # echoes closer than about one pulse length (a few ns) merge into one
 
 
 def hdl64e_elevations() -> np.ndarray:
@@ -47,6 +50,7 @@ class LidarModel:
     detection_threshold: float = 0.012  # weakest return power (reflectivity * sqrt(cos) / (r / 50 m)^2)
     foliage_depth_m: float = 0.5  # mean depth inside foliage at which a return comes back
     glazing: float = 0.3  # share of facade area that is window glass
+    beam_divergence_mrad: float = 0.0  # full width of a beam's footprint (0: a ray)
     sweep_compensation: float | None = None  # share of a sweep's motion the recording removes (None: raw)
     sweep_compensation_spread: float = 0.0  # how much that share wanders from scan to scan
 
@@ -99,6 +103,7 @@ class LidarSimulator:
         az_bias = np.deg2rad(model.azimuth_bias_spread_deg) * rng.standard_normal(64)
         self.dir_true = self._directions(azimuth, nominal + bias, az_bias).astype(np.float32)
         self.dir_nominal = self._directions(azimuth, nominal).reshape(-1, 3).astype(np.float32)
+        self._elevation_steps = -np.diff(nominal)  # between neighbouring beams, which are in elevation order
 
     def compensated_share(self, t: float) -> float:
         """The share of the sweep's motion that the recording removed from the scan at time ``t``."""
@@ -188,10 +193,59 @@ class LidarSimulator:
             r[behind] += rng.uniform(*ROOM_DEPTH_M, behind.size).astype(np.float32)
         return r, lost
 
+    def _footprints(self, raw: RawScan, rng: np.random.Generator) -> RawScan:
+        """``raw`` with each ray's return as a beam of ``beam_divergence_mrad`` sees it where it
+        straddles a depth edge with a neighbouring ray (beside it in azimuth, or the next beam down).
+        Where the edge falls between two rays changes from sweep to sweep (the car has moved), so it
+        is drawn uniformly in the gap; the share of the footprint past it is the other surface's.
+        Echoes within about a pulse length merge, weighted by their power (the range comes out
+        between the two surfaces: a mixed pixel); farther apart, the stronger echo is the return."""
+        half = 0.5e-3 * self.model.beam_divergence_mrad
+        a = self.model.azimuth_steps
+        ray = np.arange(a * 64).reshape(a, 64)
+        pairs = [
+            (ray[:-1].ravel(), ray[1:].ravel(), np.full((a - 1) * 64, 2 * np.pi / a)),
+            (ray[:, :-1].ravel(), ray[:, 1:].ravel(), np.tile(self._elevation_steps, a)),
+        ]
+        t_hit, normal = raw.t_hit.copy(), raw.normal.copy()
+        semantic, instance, refl = raw.semantic.copy(), raw.instance.copy(), raw.reflectivity.copy()
+        d = raw.rays[:, 3:]
+        ground = np.flatnonzero((semantic == GROUND_FROM_LAYOUT) & np.isfinite(t_hit))
+        refl[ground] = self.world.layout.reflectivity[  # the ground's own, as ``finish`` looks it up
+            self.world.layout.cells(raw.rays[ground, :2] + t_hit[ground, None] * d[ground, :2])]
+        for first, second, gap in pairs:
+            r, sem, ins, ref, nrm = t_hit.copy(), semantic.copy(), instance.copy(), refl.copy(), normal.copy()
+            seen = np.isfinite(r[first]) & np.isfinite(r[second])
+            first, second, gap = first[seen], second[seen], gap[seen]
+            # A step, not a slanted surface: each hit lies off the other's plane.
+            hit_1 = raw.rays[first, :3] + r[first, None] * d[first]
+            hit_2 = raw.rays[second, :3] + r[second, None] * d[second]
+            off = np.minimum(np.abs(((hit_2 - hit_1) * nrm[first]).sum(axis=1)),
+                             np.abs(((hit_1 - hit_2) * nrm[second]).sum(axis=1)))
+            edge = off > DEPTH_EDGE_M
+            first, second, gap = first[edge], second[edge], gap[edge]
+            u = rng.random(first.size) * gap  # the edge's angle from the first ray
+            power = ref * np.abs((nrm * d).sum(axis=1)) / np.maximum(r, 1e-3) ** 2
+            for own, other, share in ((first, second, (half - u) / (2 * half)),
+                                      (second, first, (half - (gap - u)) / (2 * half))):
+                hit = share > 0
+                own, other, share = own[hit], other[hit], share[hit]
+                w_own, w_other = (1 - share) * power[own], share * power[other]
+                merged = np.abs(r[own] - r[other]) < ECHO_MERGE_M
+                blended = (w_own * r[own] + w_other * r[other]) / np.maximum(w_own + w_other, 1e-12)
+                taken = ~merged & (w_other > w_own)
+                t_hit[own[merged]] = blended[merged]
+                dst, src = own[taken], other[taken]
+                t_hit[dst], normal[dst] = r[src], nrm[src]
+                semantic[dst], instance[dst], refl[dst] = sem[src], ins[src], ref[src]
+        return RawScan(raw.index, raw.rays, t_hit, normal, semantic, instance, refl, raw.column_motion)
+
     def finish(self, raw: RawScan) -> tuple[np.ndarray, np.ndarray]:
         """Returns of a cast scan: (N, 4) float32 x, y, z, intensity in the sensor frame, and (N,)
         uint32 SemanticKITTI labels (semantic | instance << 16), in firing order."""
         m = self.model
+        if m.beam_divergence_mrad > 0:
+            raw = self._footprints(raw, np.random.default_rng([*self._noise_key, raw.index, 2]))
         t_hit = raw.t_hit
         idx = np.flatnonzero(np.isfinite(t_hit) & (t_hit >= m.min_range_m) & (t_hit <= m.max_range_m))
         r = t_hit[idx]

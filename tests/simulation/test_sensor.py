@@ -162,6 +162,29 @@ def test_foliage_and_glass_give_returns_no_two_sweeps_repeat(tiny_scenario):
     assert leaf_gap(sweeps[0], sweeps[1]) > 0.03
 
 
+def test_a_beams_footprint_blurs_depth_edges_anew_each_sweep_and_is_off_by_default(tiny_scenario):
+    """With a footprint, a few returns at depth edges come back between the two surfaces or from the
+    nearer one beside its outline, differently every sweep; the rest stay on their surfaces. Off,
+    the scans are the rays' as before."""
+    world, traj, _, _ = tiny_scenario
+    exact = dict(vertical_bias_deg=0.0, vertical_bias_spread_deg=0.0, beam_range_bias_m=0.0,
+                 range_noise_m=0.0, dropout=0.0, foliage_depth_m=0.0, glazing=0.0)
+    pose = traj.scan_poses()[30]
+    still = Trajectory(np.array([0.0, 1.0]), np.stack([pose, pose]), np.array([0.5, 0.5]))
+    rays = LidarSimulator(world, lidar_model(SimulationConfig(**exact)), 0)
+    off = LidarSimulator(world, lidar_model(SimulationConfig(**exact, beam_divergence_mrad=0.0)), 0)
+    beams = LidarSimulator(world, lidar_model(SimulationConfig(**exact, beam_divergence_mrad=2.0)), 0)
+    assert np.array_equal(rays.scan(still, 0)[0], off.scan(still, 0)[0])
+    sweeps = [beams.scan(still, k)[0] for k in (0, 1)]
+    dist = _surface_distances(world, pose, sweeps[0])
+    ray_dist = _surface_distances(world, pose, rays.scan(still, 0)[0])  # > 0 only on passing cars
+    mixed = np.mean(dist > 0.05) - np.mean(ray_dist > 0.05)  # between two surfaces: merged echoes
+    assert 0.002 < mixed < 0.02
+    assert np.percentile(dist, 97) < 0.02  # the rest where they were
+    gaps = cKDTree(sweeps[1][:, :3]).query(sweeps[0][:, :3])[0]
+    assert 0.005 < np.mean(gaps > 0.05) < 0.05  # the next sweep blurs other edges, no more
+
+
 def test_compensated_sweeps_move_each_column_to_the_scans_moment(tiny_scenario):
     """``sweep_compensation: 1`` writes each column as seen from the scan's pose (KITTI's style);
     0 leaves the raw sweep; the share in between moves the columns by that share of the motion."""
