@@ -5,7 +5,9 @@ The real scans are short runs of sequence 00 (frames 0-5, 1000-1009, and the pai
 Each run is registered from scratch with KISS-ICP's defaults (as ``run`` configures it: KITTI's
 elevation correction, deskewing off for KITTI's compensated scans, on for the simulator's raw
 sweeps), and every consecutive pair's relative pose is compared with ground truth: translation error
-in cm, rotation error in millidegrees, and the translation error as a percentage of the motion. The
+in cm, rotation error in millidegrees, and the translation error as a percentage of the motion, and
+both per axis of the sensor (forward, left, up: which of the motion's six degrees the scans hold
+less well). The
 replica is the world ``simulate --trajectory poses/00.txt`` builds around the same route, so the same
 frame numbers are the same places and speeds.
 
@@ -24,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -58,7 +61,9 @@ def _link_run(
 
 
 def pair_errors(seq_dir: Path) -> np.ndarray:
-    """(pairs, 3): translation error (m), rotation error (deg), motion (m) of each consecutive pair."""
+    """(pairs, 9): translation error (m), rotation error (deg), motion (m) of each consecutive pair,
+    then the error's translation (m) along and its rotation (deg) about the sensor's x (forward),
+    y (left) and z (up) axes."""
     seq = KittiSequence(seq_dir)
     odom = KissOdometry(for_sequence(OdometryConfig(), seq))
     est = np.stack([odom.register(seq.frame(i)) for i in range(len(seq))])
@@ -68,8 +73,10 @@ def pair_errors(seq_dir: Path) -> np.ndarray:
         rel_est = rigid_inverse(est[i]) @ est[i + 1]
         rel_gt = rigid_inverse(gt[i]) @ gt[i + 1]
         err = rigid_inverse(rel_gt) @ rel_est
+        rotvec = np.degrees(Rotation.from_matrix(err[:3, :3]).as_rotvec())
         rows.append(
-            [np.linalg.norm(err[:3, 3]), rotation_angle_deg(err[:3, :3]), np.linalg.norm(rel_gt[:3, 3])]
+            [np.linalg.norm(err[:3, 3]), rotation_angle_deg(err[:3, :3]), np.linalg.norm(rel_gt[:3, 3]),
+             *err[:3, 3], *rotvec]
         )
     return np.asarray(rows)
 
@@ -118,16 +125,20 @@ def main() -> None:
     for name, runs in results.items():
         e = np.concatenate(runs)
         summary[name] = e
+        axes = np.abs(e[:, 3:9]).mean(0)
         print(
             f"{name:9s} {len(e)} pairs: translation error mean {100 * e[:, 0].mean():.2f} cm "
             f"(median {100 * np.median(e[:, 0]):.2f}), "
             f"{100 * (e[:, 0] / e[:, 2]).mean():.2f} % of the motion; "
-            f"rotation error mean {1000 * e[:, 1].mean():.1f} mdeg"
+            f"rotation error mean {1000 * e[:, 1].mean():.1f} mdeg; per axis (x forward, y left, z up), "
+            f"mean absolute translation {' / '.join(f'{100 * v:.2f}' for v in axes[:3])} cm, "
+            f"rotation {' / '.join(f'{1000 * v:.1f}' for v in axes[3:])} mdeg"
         )
     r, s = summary["real"], summary["simulated"]
     print(
         f"real / simulated: translation error x{r[:, 0].mean() / s[:, 0].mean():.1f}, "
-        f"rotation error x{r[:, 1].mean() / s[:, 1].mean():.1f}"
+        f"rotation error x{r[:, 1].mean() / s[:, 1].mean():.1f} (about x, y, z: "
+        + ", ".join(f"x{a:.1f}" for a in np.abs(r[:, 6:9]).mean(0) / np.abs(s[:, 6:9]).mean(0)) + ")"
     )
 
 
