@@ -439,6 +439,12 @@ class SimulationConfig(Section):
         "straddles a depth edge, echoes within a pulse length blend into a range between the surfaces, "
         "farther apart the stronger one returns (0: rays, the scans as before)",
     )
+    car_shadow: bool = Field(
+        False,
+        description="the car's own roof, camera rig and rack hide the ground near it from the lowest "
+        "beams, by the profile measured on KITTI's scans (benchmarks/bench_car_shadow.py; false: every "
+        "beam sees past the car, the scans as before)",
+    )
     verge_planting: float = Field(
         0.0, ge=0, le=1,
         description="share of every street's frontage lined with hedges (70 %) and garden fences (30 %) at "

@@ -46,7 +46,8 @@ def lidar_model(cfg: SimulationConfig) -> LidarModel:
         vertical_bias_deg=cfg.vertical_bias_deg, vertical_bias_spread_deg=cfg.vertical_bias_spread_deg,
         azimuth_bias_spread_deg=cfg.azimuth_bias_spread_deg, dropout=cfg.dropout,
         foliage_depth_m=cfg.foliage_depth_m, glazing=cfg.glazing,
-        beam_divergence_mrad=cfg.beam_divergence_mrad, sweep_compensation=cfg.sweep_compensation,
+        beam_divergence_mrad=cfg.beam_divergence_mrad, car_shadow=cfg.car_shadow,
+        sweep_compensation=cfg.sweep_compensation,
         sweep_compensation_spread=cfg.sweep_compensation_spread,
     )
 
@@ -157,7 +158,7 @@ def _describe(cfg: SimulationConfig, source: dict, world: World, triangles: int,
                 "azimuth_steps", "rate_hz", "max_range_m", "min_range_m", "range_noise_m",
                 "beam_range_bias_m", "vertical_bias_deg", "vertical_bias_spread_deg",
                 "azimuth_bias_spread_deg", "dropout", "foliage_depth_m", "glazing", "beam_divergence_mrad",
-                "sweep_compensation",
+                "car_shadow", "sweep_compensation",
                 "sweep_compensation_spread")},
             "deskewed": cfg.sweep_compensation is not None,
         },

@@ -7,7 +7,9 @@ has a small range offset, ranges carry 2 cm noise, and weak returns (dark, far, 
 Two kinds of surface give returns that no two sweeps repeat: foliage, where a beam stops at whatever
 leaf its footprint meets inside the crown, and window glass, which most of the beam passes through
 (to a room behind it, or to nothing the sensor detects). A beam with a footprint (``beam_divergence_mrad``)
-that straddles a depth edge returns a blend of both surfaces' echoes, or the stronger one's range."""
+that straddles a depth edge returns a blend of both surfaces' echoes, or the stronger one's range.
+With ``car_shadow`` the car's own roof, camera rig and rack hide the ground near it from the lowest
+beams, as on the KITTI car."""
 
 from __future__ import annotations
 
@@ -28,6 +30,16 @@ ROOM_DEPTH_M = (0.5, 5.0)  # where the rest come back from behind the glass
 NOISE_STREAM = 0x5E55  # marks the noise seeds of a later session's scans
 DEPTH_EDGE_M = 0.1  # neighbouring hits nearer each other's plane are one surface (mean range: the centre's)
 ECHO_MERGE_M = 1.0  # echoes closer than about one pulse length (a few ns) merge into one
+# The lowest elevation (deg) at which the KITTI car's LiDAR sees past its own roof, camera rig and rack,
+# per 10 deg of azimuth from -180 (behind, turning right) to +180 (0: ahead, 90: left): the first
+# percentile of the elevations of every real KITTI 00 scan in ../shared, bin by bin
+# (benchmarks/bench_car_shadow.py measures it again, beside a replica's).
+KITTI_CAR_SHADOW_DEG = np.array([
+    -18.95, -19.02, -22.00, -24.59, -24.21, -23.34, -24.21, -23.90, -23.65, -23.49, -23.00, -23.26,
+    -23.16, -23.16, -22.34, -23.34, -21.81, -20.00, -20.09, -21.72, -23.47, -23.26, -23.98, -23.98,
+    -23.92, -23.83, -23.70, -23.52, -23.29, -23.04, -22.77, -20.96, -21.80, -21.45, -17.15, -16.64,
+])
+SHADOW_MARGIN_DEG = 0.25  # half the spacing of the lower block's beams: a beam at the edge still sees
 
 
 def hdl64e_elevations() -> np.ndarray:
@@ -51,6 +63,7 @@ class LidarModel:
     foliage_depth_m: float = 0.5  # mean depth inside foliage at which a return comes back
     glazing: float = 0.3  # share of facade area that is window glass
     beam_divergence_mrad: float = 0.0  # full width of a beam's footprint (0: a ray)
+    car_shadow: bool = False  # the car's own body hides the ground below KITTI_CAR_SHADOW_DEG
     sweep_compensation: float | None = None  # share of a sweep's motion the recording removes (None: raw)
     sweep_compensation_spread: float = 0.0  # how much that share wanders from scan to scan
 
@@ -104,6 +117,12 @@ class LidarSimulator:
         self.dir_true = self._directions(azimuth, nominal + bias, az_bias).astype(np.float32)
         self.dir_nominal = self._directions(azimuth, nominal).reshape(-1, 3).astype(np.float32)
         self._elevation_steps = -np.diff(nominal)  # between neighbouring beams, which are in elevation order
+        self.shadowed = np.zeros(a * 64, dtype=bool)  # rays the car's own body stops, column-major
+        if model.car_shadow:
+            centres = np.arange(-175.0, 180.0, 10.0)
+            az_deg = np.degrees(np.angle(np.exp(1j * azimuth)))
+            lowest = np.interp(az_deg, centres, KITTI_CAR_SHADOW_DEG, period=360.0)
+            self.shadowed = (hdl64e_elevations()[None, :] < lowest[:, None] - SHADOW_MARGIN_DEG).ravel()
 
     def compensated_share(self, t: float) -> float:
         """The share of the sweep's motion that the recording removed from the scan at time ``t``."""
@@ -151,6 +170,7 @@ class LidarSimulator:
                 t_hit[nearer], normal[nearer] = t2[nearer], n2[nearer]
                 semantic[nearer], instance[nearer] = movers.semantic[p2], movers.instance[p2]
                 refl[nearer] = movers.reflectivity[p2]
+        t_hit[self.shadowed] = np.inf  # into the car's own roof: nothing the sensor reports
         motion = None
         if m.sweep_compensation is not None:
             # A recording compensated from its own motion estimate: each column moved into the scan's

@@ -185,6 +185,31 @@ def test_a_beams_footprint_blurs_depth_edges_anew_each_sweep_and_is_off_by_defau
     assert 0.005 < np.mean(gaps > 0.05) < 0.05  # the next sweep blurs other edges, no more
 
 
+def test_the_cars_own_body_hides_the_ground_near_it_when_asked(tiny_simulator, tiny_scenario):
+    """With car_shadow, no return comes from below the measured profile (ahead, the lowest beams
+    see nothing under -20.5 deg); beside the car the lowest beams still reach the road. Off by
+    default."""
+    from regrace_slam.simulation.sensor import KITTI_CAR_SHADOW_DEG, SHADOW_MARGIN_DEG
+
+    world, traj, _, _ = tiny_scenario
+    sim, _ = tiny_simulator
+    shaded = LidarSimulator(world, lidar_model(SimulationConfig(seed=0, car_shadow=True)), seed=0)
+    assert not sim.shadowed.any()
+    plain, _ = sim.scan(traj, 40)
+    points, _ = shaded.scan(traj, 40)
+    az = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
+    el = np.degrees(np.arctan2(points[:, 2], np.linalg.norm(points[:, :2], axis=1)))
+    lowest = np.interp(az, np.arange(-175.0, 180.0, 10.0), KITTI_CAR_SHADOW_DEG, period=360.0)
+    assert np.all(el >= lowest - SHADOW_MARGIN_DEG - 0.01)
+    ahead = np.abs(az) < 5
+    assert el[ahead].min() > -20.5
+    side = np.abs(np.abs(az) - 90) < 10
+    assert el[side].min() < -23.4
+    plain_el = np.degrees(np.arctan2(plain[:, 2], np.linalg.norm(plain[:, :2], axis=1)))
+    lost = 1 - np.count_nonzero(el < -21.5) / np.count_nonzero(plain_el < -21.5)
+    assert 0.4 < lost < 0.8  # of the two lowest degrees' returns (KITTI's scans: about 0.6 fewer)
+
+
 def test_compensated_sweeps_move_each_column_to_the_scans_moment(tiny_scenario):
     """``sweep_compensation: 1`` writes each column as seen from the scan's pose (KITTI's style);
     0 leaves the raw sweep; the share in between moves the columns by that share of the motion."""
