@@ -4,7 +4,9 @@ An ICP iteration's cost grows with the number of source points and with the loca
 how many voxels a scan reaches into; this prints, scan by scan, the 1 m voxels each occupies (KISS-ICP's
 map voxel on KITTI), the 1.5 m voxels (its source grid, one point each), the 90th percentile of range
 and the share of points beyond 50 m, for the real scans in ``REAL_DIR`` and the simulated scans of
-the same frame numbers in ``SIM_DIR`` (a simulated route around the same trajectory).
+the same frame numbers in ``SIM_DIR`` (a simulated route around the same trajectory); then how many
+points a scan holds in each band of range, above the ground and on it (what stands by the street,
+and how far the sensor reaches).
 
     .venv/bin/python benchmarks/compare_scans.py SIM_DIR REAL_DIR
 
@@ -25,6 +27,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from regrace_slam.io.kitti import read_bin  # noqa: E402
 
 MAX_RANGE_M = 100.0  # KISS-ICP's default range filter
+RANGE_BANDS_M = (0, 5, 10, 20, 30, 40, 60, 80, 120)
+GROUND_BELOW_M = -1.3  # the sensor stands 1.73 m above the road: lower points are the ground's
+
+
+def range_profile(path: Path) -> np.ndarray:
+    """(2, bands): points of one scan per band of range, above the ground (first row) and on it."""
+    xyz = read_bin(path)[:, :3]
+    r = np.linalg.norm(xyz, axis=1)
+    low = xyz[:, 2] < GROUND_BELOW_M
+    return np.stack([np.histogram(r[~low], RANGE_BANDS_M)[0], np.histogram(r[low], RANGE_BANDS_M)[0]])
 
 
 def extent(path: Path) -> tuple[int, int, float, float]:
@@ -45,7 +57,7 @@ def main() -> None:
     real = sorted(real_dir.glob("*.bin"))
     if not real:
         raise SystemExit(f"{real_dir}: no .bin scans")
-    rows = []
+    rows, profiles = [], []
     heads = ("1 m voxels", "1.5 m voxels", "range p90 (m)", "beyond 50 m")
     print(f"{'frame':>6}  " + "  ".join(f"{h:>{w}}" for h, w in zip(heads, (17, 17, 15, 15), strict=True)))
     pair = "{:>8} {:>8}  "
@@ -57,6 +69,7 @@ def main() -> None:
             continue
         a, b = extent(path), extent(sim)
         rows.append((a, b))
+        profiles.append((range_profile(path), range_profile(sim)))
         print(
             f"{path.stem:>6}  {a[0]:8d} {b[0]:8d}  {a[1]:8d} {b[1]:8d}  {a[2]:7.1f} {b[2]:7.1f}  "
             f"{100 * a[3]:6.1f}% {100 * b[3]:6.1f}%"
@@ -72,6 +85,15 @@ def main() -> None:
         f"{stats[:, 1, 1].mean() / stats[:, 0, 1].mean():.2f}x; "
         f"per frame {per_frame.min():.2f}-{per_frame.max():.2f}x"
     )
+    real_p, sim_p = (np.mean([p[k] for p in profiles], axis=0) for k in (0, 1))
+    print(f"\npoints a scan by range (m), mean over the {len(rows)} frames; ground: below "
+          f"{GROUND_BELOW_M} m in the sensor's frame")
+    print("| | " + " | ".join(f"{a}-{b}" for a, b in zip(RANGE_BANDS_M[:-1], RANGE_BANDS_M[1:], strict=True))
+          + " |")
+    print("|---|" + "---|" * (len(RANGE_BANDS_M) - 1))
+    for name, prof in (("real", real_p), ("simulated", sim_p)):
+        for k, part in enumerate(("above the ground", "ground")):
+            print(f"| {name}, {part} | " + " | ".join(f"{v:.0f}" for v in prof[k]) + " |")
 
 
 if __name__ == "__main__":

@@ -422,6 +422,12 @@ class SimulationConfig(Section):
         0.0, ge=0, description="beam-to-beam spread of the error in the beams' calibrated azimuth offsets "
         "(each beam fires that much to the side of where its points are written)")
     dropout: float = Field(0.015, ge=0, lt=1, description="random loss of returns")
+    detection_threshold: float = Field(
+        0.012, gt=0,
+        description="the return power detected half the time, as reflectivity * sqrt(cos incidence) / "
+        "(range / 50 m)^2: 0.012 detects a 10 % surface facing the sensor out to 144 m; the HDL-64E's "
+        "datasheet range, 50 m for pavement (about 10 %), is 0.1",
+    )
     foliage_depth_m: float = Field(
         0.5, ge=0,
         description="mean depth inside foliage at which a return comes back, drawn anew each sweep "
