@@ -11,8 +11,9 @@ raw sweeps deskewed), scored against the route.
 
 A setting is NAME or NAME=KEY:VALUE,... over ``simulation`` (its keys are in docs/configuration.md).
 The route defaults to KITTI 00's ground truth in ../shared; ``--reuse`` keeps replicas already
-written. Prints KITTI t_err (%), r_err (deg/100 m) and ATE (m) per setting, each one's ratio to
-the first setting's, and the share of the scans' points in each group of classes beside
+written; ``--odometry max_range:60,voxel_size:1.0`` registers them with other odometry settings.
+Prints KITTI t_err (%), r_err (deg/100 m) and ATE (m) per setting, each one's ratio to the first
+setting's, and the share of the scans' points in each group of classes beside
 SemanticKITTI's published shares (what the scene is made of, which the simulator should match).
 """
 
@@ -55,8 +56,11 @@ def main() -> None:
     ap.add_argument("--scans", type=int, default=800)
     ap.add_argument("--setting", action="append", default=None)
     ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--odometry", default="", help="KEY:VALUE,... over ``odometry`` for every setting "
+                    "(e.g. max_range:60,voxel_size:1.0: how much the far points hold)")
     args = ap.parse_args()
     settings = [parse_setting(s) for s in (args.setting or ["defaults"])]
+    odometry = OdometryConfig.model_validate(parse_setting("odometry=" + args.odometry)[1])
     rows = []
     for name, values in settings:
         cfg = SimulationConfig.model_validate({**SimulationConfig().model_dump(), **values, "plot": False})
@@ -68,7 +72,7 @@ def main() -> None:
         t_sim = time.perf_counter() - t0
         seq = KittiSequence(root)
         t0 = time.perf_counter()
-        est = run_odometry(seq, OdometryConfig())
+        est = run_odometry(seq, odometry)
         t_odo = time.perf_counter() - t0
         gt = seq.gt_poses[: len(est)]
         t_err, r_err = kitti_errors(est, gt, seq.calib)
