@@ -120,8 +120,7 @@ class LidarSimulator:
         self.shadowed = np.zeros(a * 64, dtype=bool)  # rays the car's own body stops, column-major
         if model.car_shadow:
             centres = np.arange(-175.0, 180.0, 10.0)
-            az_deg = np.degrees(np.angle(np.exp(1j * azimuth)))
-            lowest = np.interp(az_deg, centres, KITTI_CAR_SHADOW_DEG, period=360.0)
+            lowest = np.interp(np.degrees(azimuth), centres, KITTI_CAR_SHADOW_DEG, period=360.0)
             self.shadowed = (hdl64e_elevations()[None, :] < lowest[:, None] - SHADOW_MARGIN_DEG).ravel()
 
     def compensated_share(self, t: float) -> float:
@@ -213,6 +212,12 @@ class LidarSimulator:
             r[behind] += rng.uniform(*ROOM_DEPTH_M, behind.size).astype(np.float32)
         return r, lost
 
+    def _ground_cells(self, raw: RawScan, rays: np.ndarray, ranges: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The layout cells that rays ``rays`` of ``raw`` hit at ``ranges``: the ground's class and
+        reflectivity are the layout's there, not the ground mesh's."""
+        return self.world.layout.cells(raw.rays[rays, :2] + ranges[:, None] * raw.rays[rays, 3:5])
+
     def _footprints(self, raw: RawScan, rng: np.random.Generator) -> RawScan:
         """``raw`` with each ray's return as a beam of ``beam_divergence_mrad`` sees it where it
         straddles a depth edge with a neighbouring ray (beside it in azimuth, or the next beam down).
@@ -231,8 +236,7 @@ class LidarSimulator:
         semantic, instance, refl = raw.semantic.copy(), raw.instance.copy(), raw.reflectivity.copy()
         d = raw.rays[:, 3:]
         ground = np.flatnonzero((semantic == GROUND_FROM_LAYOUT) & np.isfinite(t_hit))
-        refl[ground] = self.world.layout.reflectivity[  # the ground's own, as ``finish`` looks it up
-            self.world.layout.cells(raw.rays[ground, :2] + t_hit[ground, None] * d[ground, :2])]
+        refl[ground] = self.world.layout.reflectivity[self._ground_cells(raw, ground, t_hit[ground])]
         for first, second, gap in pairs:
             r, sem, ins, ref, nrm = t_hit.copy(), semantic.copy(), instance.copy(), refl.copy(), normal.copy()
             seen = np.isfinite(r[first]) & np.isfinite(r[second])
@@ -273,8 +277,7 @@ class LidarSimulator:
         semantic, instance, refl = raw.semantic[idx], raw.instance[idx], raw.reflectivity[idx]
         ground = np.flatnonzero(semantic == GROUND_FROM_LAYOUT)
         if ground.size:
-            xy = raw.rays[idx[ground], :2] + r[ground, None] * d[ground, :2]
-            cells = self.world.layout.cells(xy)
+            cells = self._ground_cells(raw, idx[ground], r[ground])
             semantic[ground] = self.world.layout.label[cells]
             refl[ground] = self.world.layout.reflectivity[cells]
         cos_inc = np.clip(np.abs((raw.normal[idx] * d).sum(axis=1)), 1e-3, 1.0)
