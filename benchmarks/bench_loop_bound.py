@@ -13,9 +13,11 @@ back-end's ``odometry_sigmas`` are set from, then for each the SLAM ATE and its 
 odometry's. Row 2 says what better registration could
 give; row 3 what any loop detector could give with the same odometry and noise models. The gap
 between the anchors' ATE and every scan's is the odometry's own error within the submap strides,
-which no loop removes. Needs a sequence with ground truth.
+which no loop removes. ``--measured-sigmas`` gives every odometry edge, instead of the run's noise
+model, the spread of the odometry's own errors over one stride (what a chain of independent errors
+would assume, measured on this run). Needs a sequence with ground truth.
 
-    .venv/bin/python benchmarks/bench_loop_bound.py RUN_DIR [--radius 3 5 8]
+    .venv/bin/python benchmarks/bench_loop_bound.py RUN_DIR [--radius 3 5 8] [--measured-sigmas]
 """
 
 from __future__ import annotations
@@ -58,6 +60,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--radius", type=float, nargs="+", default=[3.0, 5.0, 8.0])
+    ap.add_argument("--measured-sigmas", action="store_true",
+                    help="odometry edges' sigmas: the spread of their errors over one stride")
     args = ap.parse_args()
     run = args.run_dir
     meta = json.loads((run / "run.json").read_text())
@@ -89,6 +93,11 @@ def main() -> None:
     def exact(a: int, b: int) -> gtsam.Pose3:
         return gtsam.Pose3(np.linalg.inv(truth[a]) @ truth[b])
 
+    stride = np.stack([gtsam.Pose3.Logmap(exact(*f.keys()).between(f.measured())) for f in chain])
+    if args.measured_sigmas:
+        measured = gtsam.noiseModel.Diagonal.Sigmas(stride.std(axis=0))
+        chain = [gtsam.BetweenFactorPose3(*f.keys(), f.measured(), measured) for f in chain]
+
     def solve(factors: list) -> tuple[float, float]:
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.PriorFactorPose3(0, start.atPose3(0), gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
@@ -119,7 +128,6 @@ def main() -> None:
             gtsam.BetweenFactorPose3(int(a), int(b), exact(a, b), noise) for a, b in zip(q, c, strict=True)
         ]))
     print(f"{run}: {len(odometry)} scans, {n} submaps; odometry ATE {odo:.4f} m")
-    stride = np.stack([gtsam.Pose3.Logmap(exact(*f.keys()).between(f.measured())) for f in chain])
     spread = " ".join(f"{x:.4f}" for x in stride.std(axis=0))
     print(f"odometry error per stride, std (roll pitch yaw rad, x y z m; backend.odometry_sigmas): {spread}")
     print(f"{'loops':<48} {'SLAM ATE [m]':>12} {'ratio':>7} {'anchors only [m]':>17}")
