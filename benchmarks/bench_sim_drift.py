@@ -11,7 +11,10 @@ raw sweeps deskewed), scored against the route.
 
 A setting is NAME or NAME=KEY:VALUE,... over ``simulation`` (its keys are in docs/configuration.md).
 The route defaults to KITTI 00's ground truth in ../shared; ``--reuse`` keeps replicas already
-written; ``--odometry max_range:60,voxel_size:1.0`` registers them with other odometry settings.
+written; ``--odometry max_range:60,voxel_size:1.0`` registers them with other odometry settings;
+``--noise-streams 0 1 2`` writes every setting once per stream, its noise drawn anew each time (the
+same world, route and beam errors) and prints the spread over them: how far apart two rows must be
+to say more than the noise does.
 Prints KITTI t_err (%), r_err (deg/100 m) and ATE (m) per setting, each one's ratio to the first
 setting's, and the share of the scans' points in each group of classes beside
 SemanticKITTI's published shares (what the scene is made of, which the simulator should match).
@@ -56,19 +59,22 @@ def main() -> None:
     ap.add_argument("--scans", type=int, default=800)
     ap.add_argument("--setting", action="append", default=None)
     ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--noise-streams", type=int, nargs="+", default=[0],
+                    help="draw every setting's noise once per stream (0: the simulator's own)")
     ap.add_argument("--odometry", default="", help="KEY:VALUE,... over ``odometry`` for every setting "
                     "(e.g. max_range:60,voxel_size:1.0: how much the far points hold)")
     args = ap.parse_args()
     settings = [parse_setting(s) for s in (args.setting or ["defaults"])]
     odometry = OdometryConfig.model_validate(parse_setting("odometry=" + args.odometry)[1])
     rows = []
-    for name, values in settings:
+    for (name, values), stream in ((s, k) for s in settings for k in args.noise_streams):
         cfg = SimulationConfig.model_validate({**SimulationConfig().model_dump(), **values, "plot": False})
-        root = args.out / name / "sequences" / cfg.sequence
+        folder = args.out / (name if stream == 0 else f"{name}_noise{stream}")
+        root = folder / "sequences" / cfg.sequence
         t0 = time.perf_counter()
         if not (args.reuse and (root / "poses.txt").is_file()):
-            simulate(args.out / name, cfg, trajectory_file=args.trajectory, calib_file=args.calib,
-                     max_scans=args.scans)
+            simulate(folder, cfg, trajectory_file=args.trajectory, calib_file=args.calib,
+                     max_scans=args.scans, noise_stream=stream)
         t_sim = time.perf_counter() - t0
         seq = KittiSequence(root)
         t0 = time.perf_counter()
@@ -79,8 +85,9 @@ def main() -> None:
         ate = ate_rmse(est, gt)
         points = np.mean([len(seq.frame(i).points) for i in range(0, len(seq), max(len(seq) // 20, 1))])
         shares = class_shares(json.loads((root / "world.json").read_text())["label_fractions"])
-        rows.append((name, values, t_err, r_err, ate, shares))
-        print(f"[{name}] {values or 'defaults'}: {len(est)} scans, {points:.0f} points a scan, "
+        rows.append((name, values, t_err, r_err, ate, shares, stream))
+        print(f"[{name}, noise {stream}] {values or 'defaults'}: {len(est)} scans, "
+              f"{points:.0f} points a scan, "
               f"t_err {t_err:.3f} %, r_err {r_err:.3f} deg/100 m, ATE {ate:.3f} m "
               f"(simulated in {t_sim:.0f} s, odometry {t_odo:.0f} s); points: "
               + ", ".join(f"{k} {v:.3f}" for k, v in shares.items()), flush=True)
@@ -88,12 +95,22 @@ def main() -> None:
     groups = " | ".join(GROUPS)
     print(f"\n| setting | t_err % | r_err deg/100 m | ATE m | t_err / first | {groups} |")
     print("|---|---|---|---|---|" + "---|" * len(GROUPS))
-    for name, values, t_err, r_err, ate, shares in rows:
+    for name, values, t_err, r_err, ate, shares, stream in rows:
         label = ", ".join(f"`{k}: {v:g}`" for k, v in values.items()) or name
+        label += f" (noise {stream})" if stream else ""
         cells = " | ".join(f"{shares[g]:.3f}" for g in GROUPS)
         print(f"| {label} | {t_err:.3f} | {r_err:.3f} | {ate:.3f} | {t_err / base[2]:.2f} | {cells} |")
     ref = " | ".join(f"{SEMANTIC_KITTI[g]:.3f}" for g in GROUPS)
     print(f"| SemanticKITTI 00-10 (published class shares) | | | | | {ref} |")
+    if len(args.noise_streams) > 1:
+        print(f"\nover {len(args.noise_streams)} noise streams: mean (min-max)")
+        print("| setting | t_err % | r_err deg/100 m | ATE m |\n|---|---|---|---|")
+        k = len(args.noise_streams)
+        for i in range(0, len(rows), k):
+            figures = np.array([r[2:5] for r in rows[i : i + k]])
+            label = ", ".join(f"`{a}: {v:g}`" for a, v in rows[i][1].items()) or rows[i][0]
+            print(f"| {label} | " + " | ".join(
+                f"{c.mean():.3f} ({c.min():.3f}-{c.max():.3f})" for c in figures.T) + " |")
 
 
 # Share of a scan's points per group of SemanticKITTI classes (ids of DESIGN.md), and the published

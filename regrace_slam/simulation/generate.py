@@ -239,14 +239,17 @@ def simulate(
     max_scans: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     threads: int = 0,
+    noise_stream: int = 0,
 ) -> SimulatedSequence:
     """Generate ``out_dir/sequences/<cfg.sequence>``; ``progress(done, total)`` after each scan.
-    ``threads``: the ray caster's threads (0: all cores)."""
+    ``threads``: the ray caster's threads (0: all cores). ``noise_stream``: 0, or another number to
+    draw every scan's noise anew (the same world, route and beam errors): how much a figure moves
+    with the noise alone."""
     cfg = cfg or SimulationConfig()
     world, traj, tr, info = build_scenario(cfg, route, trajectory_file, calib_file, max_scans)
     title = f"{info.get('preset') or info.get('trajectory_file')}, seed {cfg.seed}"
     return _write_sequence(out_dir, cfg.sequence, cfg, world, traj, tr, info, traj.scan_poses()[0], title,
-                           progress, threads)
+                           progress, threads, stream=noise_stream)
 
 
 def simulate_sessions(

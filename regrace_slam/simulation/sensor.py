@@ -27,7 +27,7 @@ WINDOW_BAND_M = (0.9, 2.4)  # sill and head of a floor's windows above its floor
 WINDOW_BAY_M = 2.6  # facade width per window
 GLASS_NO_RETURN = 0.5  # glass hits with nothing detected (specular reflection, a dark room)
 ROOM_DEPTH_M = (0.5, 5.0)  # where the rest come back from behind the glass
-NOISE_STREAM = 0x5E55  # marks the noise seeds of a later session's scans
+NOISE_STREAM = 0x5E55  # marks the noise seeds of a later session's scans, or of noise drawn anew
 DEPTH_EDGE_M = 0.1  # neighbouring hits nearer each other's plane are one surface (mean range: the centre's)
 ECHO_MERGE_M = 1.0  # echoes closer than about one pulse length (a few ns) merge into one
 # The lowest elevation (deg) at which the KITTI car's LiDAR sees past its own roof, camera rig and rack,

@@ -45,6 +45,23 @@ def test_same_seed_same_bytes_other_seed_other_bytes(small_sequence, tmp_path):
     assert (other.root / "velodyne" / "000000.bin").read_bytes() != a["velodyne/000000.bin"]
 
 
+def test_a_noise_stream_draws_the_noise_anew_in_the_same_world(small_sequence, tmp_path):
+    _, result = small_sequence
+    cfg = SimulationConfig(seed=3, plot=False)
+    redrawn = simulate(tmp_path, cfg, route="tiny", max_scans=2, noise_stream=1)
+    a, b = KittiSequence(result.root), KittiSequence(redrawn.root)
+    np.testing.assert_array_equal(a.gt_poses[:2], b.gt_poses)
+    for i in range(2):
+        pa, pb = a.frame(i).points, b.frame(i).points
+        assert pa.shape != pb.shape or not np.array_equal(pa, pb), f"scan {i}: the same noise"
+        # The same world seen by the same sensor: as many returns to within the dropout's scatter,
+        # and the same classes in the same shares.
+        assert abs(len(pb) / len(pa) - 1.0) < 0.01
+        share_a = np.bincount(a.frame(i).semantic, minlength=1 << 16) / len(pa)
+        share_b = np.bincount(b.frame(i).semantic, minlength=1 << 16) / len(pb)
+        assert np.abs(share_a - share_b).max() < 0.005
+
+
 def test_layout_reads_back_through_the_kitti_reader(small_sequence):
     out, result = small_sequence
     assert result.root == out / "sequences" / "00"
