@@ -11,6 +11,14 @@ less well). The
 replica is the world ``simulate --trajectory poses/00.txt`` builds around the same route, so the same
 frame numbers are the same places and speeds.
 
+The reference is KITTI's ground truth (the car's GPS/IMU), and it has noise of its own; the replica
+drives exactly that trajectory, so any jitter in it is true motion there and an error of the
+reference on the real scans. Two figures say how much: per axis, the correlation of the estimated
+per-pair rotation with the ground truth's (a scan pair tracks the reference's turn from one frame to
+the next, or it does not), and the ground truth's own frame-to-frame jitter over the whole sequence
+(the standard deviation of the change of its per-frame rotation about each axis: white noise of s
+per pose gives sqrt(6) s, a smooth motion next to nothing).
+
     python benchmarks/bench_real_vs_sim_odometry.py REPLICA_SEQ_DIR
 
 (REPLICA_SEQ_DIR: e.g. OUT/sequences/00 of ``regrace-slam simulate --trajectory
@@ -32,7 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from regrace_slam.config import OdometryConfig  # noqa: E402
 from regrace_slam.geometry import rigid_inverse, rotation_angle_deg  # noqa: E402
-from regrace_slam.io.kitti import KittiSequence  # noqa: E402
+from regrace_slam.io.kitti import KittiSequence, read_calib, velo_poses_from_camera  # noqa: E402
+from regrace_slam.io.trajectory import read_kitti_poses  # noqa: E402
 from regrace_slam.odometry import KissOdometry, for_sequence  # noqa: E402
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
@@ -61,9 +70,9 @@ def _link_run(
 
 
 def pair_errors(seq_dir: Path) -> np.ndarray:
-    """(pairs, 9): translation error (m), rotation error (deg), motion (m) of each consecutive pair,
+    """(pairs, 15): translation error (m), rotation error (deg), motion (m) of each consecutive pair,
     then the error's translation (m) along and its rotation (deg) about the sensor's x (forward),
-    y (left) and z (up) axes."""
+    y (left) and z (up) axes, then the estimated and the true rotation (deg) about the same axes."""
     seq = KittiSequence(seq_dir)
     odom = KissOdometry(for_sequence(OdometryConfig(), seq))
     est = np.stack([odom.register(seq.frame(i)) for i in range(len(seq))])
@@ -73,12 +82,22 @@ def pair_errors(seq_dir: Path) -> np.ndarray:
         rel_est = rigid_inverse(est[i]) @ est[i + 1]
         rel_gt = rigid_inverse(gt[i]) @ gt[i + 1]
         err = rigid_inverse(rel_gt) @ rel_est
-        rotvec = np.degrees(Rotation.from_matrix(err[:3, :3]).as_rotvec())
+        rotvec = np.degrees(Rotation.from_matrix(np.stack([err, rel_est, rel_gt])[:, :3, :3]).as_rotvec())
         rows.append(
             [np.linalg.norm(err[:3, 3]), rotation_angle_deg(err[:3, :3]), np.linalg.norm(rel_gt[:3, 3]),
-             *err[:3, 3], *rotvec]
+             *err[:3, 3], *rotvec.ravel()]
         )
     return np.asarray(rows)
+
+
+def reference_jitter(poses_file: Path, calib_file: Path) -> np.ndarray:
+    """(3,) standard deviation (deg) of the change, from one frame to the next, of the ground truth's
+    per-frame rotation about the sensor's x, y, z axes, over the whole sequence (moving frames)."""
+    poses = velo_poses_from_camera(read_kitti_poses(poses_file), read_calib(calib_file))
+    rel = rigid_inverse(poses[:-1]) @ poses[1:]
+    rotvec = np.degrees(Rotation.from_matrix(rel[:, :3, :3]).as_rotvec())
+    moving = np.linalg.norm(rel[:, :3, 3], axis=1) > 0.5
+    return np.diff(rotvec, axis=0)[moving[1:] & moving[:-1]].std(axis=0)
 
 
 def main() -> None:
@@ -134,6 +153,14 @@ def main() -> None:
             f"mean absolute translation {' / '.join(f'{100 * v:.2f}' for v in axes[:3])} cm, "
             f"rotation {' / '.join(f'{1000 * v:.1f}' for v in axes[3:])} mdeg"
         )
+    for name, e in summary.items():
+        corr = [np.corrcoef(e[:, 9 + a], e[:, 12 + a])[0, 1] for a in range(3)]
+        print(f"{name:9s} per-pair rotation against the ground truth's, correlation about x, y, z: "
+              + " / ".join(f"{c:.2f}" for c in corr))
+    jitter = reference_jitter(KITTI / "poses" / "00.txt", KITTI / "calib" / "00.txt")
+    print("KITTI 00's ground truth, change of the per-frame rotation from one frame to the next, std about "
+          "x, y, z: " + " / ".join(f"{1000 * j:.0f}" for j in jitter) + " mdeg (white noise of s per pose: "
+          "sqrt(6) s)")
     r, s = summary["real"], summary["simulated"]
     print(
         f"real / simulated: translation error x{r[:, 0].mean() / s[:, 0].mean():.1f}, "
