@@ -11,13 +11,14 @@ less well). The
 replica is the world ``simulate --trajectory poses/00.txt`` builds around the same route, so the same
 frame numbers are the same places and speeds.
 
-The reference is KITTI's ground truth (the car's GPS/IMU), and it has noise of its own; the replica
-drives exactly that trajectory, so any jitter in it is true motion there and an error of the
-reference on the real scans. Two figures say how much: per axis, the correlation of the estimated
-per-pair rotation with the ground truth's (a scan pair tracks the reference's turn from one frame to
-the next, or it does not), and the ground truth's own frame-to-frame jitter over the whole sequence
-(the standard deviation of the change of its per-frame rotation about each axis: white noise of s
-per pose gives sqrt(6) s, a smooth motion next to nothing).
+The reference is KITTI's ground truth (the car's GPS/IMU), which may have noise of its own. The
+replica drives exactly that trajectory, so any jitter in it is true motion there; on the real scans,
+as far as it is the reference's noise and not the car's motion, it counts as the odometry's error.
+Two figures bear on it: per axis, the correlation of the estimated per-pair rotation with the ground
+truth's (whether a scan pair follows the reference's change from one frame to the next), and the
+ground truth's own frame-to-frame change over the whole sequence (the standard deviation of the
+change of its per-frame rotation about each axis: white noise of s per pose gives sqrt(6) s; a
+smooth motion gives its angular acceleration times the frame interval).
 
     python benchmarks/bench_real_vs_sim_odometry.py REPLICA_SEQ_DIR
 
