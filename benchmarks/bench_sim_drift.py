@@ -51,6 +51,11 @@ def parse_setting(text: str) -> tuple[str, dict]:
     return name, values
 
 
+def setting_label(name: str, values: dict) -> str:
+    """A table row's name: the setting's values, or its name when it changes nothing."""
+    return ", ".join(f"`{k}: {v:g}`" for k, v in values.items()) or name
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
@@ -96,8 +101,7 @@ def main() -> None:
     print(f"\n| setting | t_err % | r_err deg/100 m | ATE m | t_err / first | {groups} |")
     print("|---|---|---|---|---|" + "---|" * len(GROUPS))
     for name, values, t_err, r_err, ate, shares, stream in rows:
-        label = ", ".join(f"`{k}: {v:g}`" for k, v in values.items()) or name
-        label += f" (noise {stream})" if stream else ""
+        label = setting_label(name, values) + (f" (noise {stream})" if stream else "")
         cells = " | ".join(f"{shares[g]:.3f}" for g in GROUPS)
         print(f"| {label} | {t_err:.3f} | {r_err:.3f} | {ate:.3f} | {t_err / base[2]:.2f} | {cells} |")
     ref = " | ".join(f"{SEMANTIC_KITTI[g]:.3f}" for g in GROUPS)
@@ -108,8 +112,7 @@ def main() -> None:
         k = len(args.noise_streams)
         for i in range(0, len(rows), k):
             figures = np.array([r[2:5] for r in rows[i : i + k]])
-            label = ", ".join(f"`{a}: {v:g}`" for a, v in rows[i][1].items()) or rows[i][0]
-            print(f"| {label} | " + " | ".join(
+            print(f"| {setting_label(*rows[i][:2])} | " + " | ".join(
                 f"{c.mean():.3f} ({c.min():.3f}-{c.max():.3f})" for c in figures.T) + " |")
 
 
