@@ -27,6 +27,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 from regrace_slam.config import Config, LoopConfig  # noqa: E402
 from regrace_slam.io.atomic import atomic_write_text, output_folder  # noqa: E402
@@ -50,15 +51,11 @@ def parse_weights(items: list[str]) -> dict[str, Path | None]:
 
 def parse_loops(items: list[str]) -> dict[str, dict]:
     """NAME=KEY:VALUE,... loop-setting variants, validated against the configuration tree."""
-    import yaml
+    from bench_sim_drift import parse_setting
 
     variants: dict[str, dict] = {"default": {}}
     for item in items:
-        name, _, body = item.partition("=")
-        values = {}
-        for pair in filter(None, body.split(",")):
-            key, _, value = pair.partition(":")
-            values[key.strip()] = yaml.safe_load(value)
+        name, values = parse_setting(item)
         try:
             LoopConfig.model_validate(values)
         except Exception as err:  # pydantic's message names the setting
@@ -105,7 +102,7 @@ def build(seq_dir: Path, cfgs: dict[str, Config], features: set[str], stride_m: 
         subs = build_evaluation_submaps(sequence, first, describe, stride_m)
     built = {id(d): i for i, d in enumerate(side[keys[0]])}
     order = [built[id(d)] for d in subs.descriptors]
-    return sequence, {k: replace(subs, descriptors=[side[k][i] for i in order]) for k in keys}
+    return {k: replace(subs, descriptors=[side[k][i] for i in order]) for k in keys}
 
 
 def evaluate(subs, cfg: Config) -> dict:
@@ -168,18 +165,18 @@ def main() -> None:
     weights, variants = parse_weights(args.weights), parse_loops(args.loops)
     cfgs = configs(weights, args.config)
     output_folder(args.out)
+    # Each variant validated as a whole over what the configuration set (method: paper fixes the
+    # matching, and refuses a value set against it).
+    run_cfgs = {
+        (name, v): cfg.model_copy(update={"loops": loop_variant(cfg, values)})
+        for name, cfg in cfgs.items()
+        for v, values in variants.items()
+    }
+    features = {c.loops.object_features for c in run_cfgs.values()}
     rows = []
     for seq_dir in args.sequences:
         started = time.perf_counter()
-        # Each variant validated as a whole over what the configuration set (method: paper fixes
-        # the matching, and refuses a value set against it).
-        run_cfgs = {
-            (name, v): cfg.model_copy(update={"loops": loop_variant(cfg, values)})
-            for name, cfg in cfgs.items()
-            for v, values in variants.items()
-        }
-        features = {c.loops.object_features for c in run_cfgs.values()}
-        _, described = build(seq_dir, cfgs, features, args.stride)
+        described = build(seq_dir, cfgs, features, args.stride)
         built_s = time.perf_counter() - started
         for (name, v), cfg in run_cfgs.items():
             t0 = time.perf_counter()

@@ -42,12 +42,14 @@ KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
 
 
 def parse_setting(text: str) -> tuple[str, dict]:
+    """NAME or NAME=KEY:VALUE,...: each value read as YAML reads it (a number, true / false, a word)."""
+    import yaml
+
     name, _, body = text.partition("=")
     values = {}
     for item in filter(None, body.split(",")):
         key, _, value = item.partition(":")
-        values[key.strip()] = float(value) if value.strip().lower() not in ("true", "false") else (
-            value.strip().lower() == "true")
+        values[key.strip()] = yaml.safe_load(value)
     return name, values
 
 
