@@ -89,6 +89,8 @@ def build_evaluation_submaps(
     poses, times, objects, descriptors, pending = [], [], [], [], []
 
     def flush() -> None:
+        if not pending:  # a describer is only ever shown submaps
+            return
         descriptors.extend(describe(pending))
         objects.extend(_thin(o, keep_points) for o in pending)
         pending.clear()
