@@ -5,8 +5,9 @@ computes them, one table.
     python benchmarks/bench_held_out.py SEQ [SEQ ...] --out DIR [--stride 3] \
         [--weights NAME=PATH ...] [--loops NAME=KEY:VALUE,KEY:VALUE ...]
 
-``--weights shipped`` (the default) is the shipped network; ``NAME=PATH`` any weights file (all must
-share one network size, which sets the objects' point count). ``--loops`` adds loop-stage variants
+``--weights shipped`` (the default) is the shipped network, ``untrained`` one of its size and scale
+that was never trained (torch seed 0, written to DIR/untrained.pt); ``NAME=PATH`` any weights file
+(all must share one network size, which sets the objects' point count). ``--loops`` adds loop-stage variants
 (``loops.*`` settings, e.g. ``paper=method:paper`` or ``node=object_features:node``), each run with
 every network; the default variant is the configuration as it stands. Submaps, objects and the
 forward pass do not depend on the loop settings, so a sequence's scans are read and fused once,
@@ -34,13 +35,14 @@ from regrace_slam.io.atomic import atomic_write_text, output_folder  # noqa: E40
 
 
 def parse_weights(items: list[str]) -> dict[str, Path | None]:
-    """NAME=PATH pairs; ``shipped`` alone is the shipped network."""
+    """NAME=PATH pairs; ``shipped`` alone is the shipped network, ``untrained`` alone an untrained one
+    (its path is filled in by ``write_untrained``)."""
     out: dict[str, Path | None] = {}
     for item in items:
         name, _, path = item.partition("=")
         if not path:
-            if name != "shipped":
-                raise SystemExit(f"--weights {item!r}: give NAME=PATH (or 'shipped')")
+            if name not in ("shipped", "untrained"):
+                raise SystemExit(f"--weights {item!r}: give NAME=PATH (or 'shipped', 'untrained')")
             out[name] = None
         else:
             if not Path(path).is_file():
@@ -62,6 +64,21 @@ def parse_loops(items: list[str]) -> dict[str, dict]:
             raise SystemExit(f"--loops {item!r}: {err}") from None
         variants[name] = values
     return variants
+
+
+def write_untrained(path: Path) -> Path:
+    """A never-trained network of the shipped one's size and coordinate scale (torch seed 0): the
+    baseline that says what training adds."""
+    import torch
+
+    from regrace_slam.model.network import RegraceNet
+    from regrace_slam.model.weights import load_default, save_weights
+
+    shipped = load_default()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    save_weights(path, RegraceNet(shipped.net.cfg), scale=shipped.scale, metadata={"untrained": True})
+    return path
 
 
 def loop_variant(cfg: Config, values: dict) -> LoopConfig:
@@ -163,8 +180,10 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=None, help="YAML over the cpu preset, as for evaluate")
     args = parser.parse_args()
     weights, variants = parse_weights(args.weights), parse_loops(args.loops)
-    cfgs = configs(weights, args.config)
     output_folder(args.out)
+    if "untrained" in weights and weights["untrained"] is None:
+        weights["untrained"] = write_untrained(args.out / "untrained.pt")
+    cfgs = configs(weights, args.config)
     # Each variant validated as a whole over what the configuration set (method: paper fixes the
     # matching, and refuses a value set against it).
     run_cfgs = {
