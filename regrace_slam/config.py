@@ -352,7 +352,10 @@ class BackendConfig(Section):
         1.0, gt=0, description="its parameter, in whitened units (for DCS: Phi of Agarwal et al. 2013)"
     )
     gnc_verification: bool = Field(
-        True, description="re-solve with GNC after each update that brought new loops; drop loops of weight 0"
+        True,
+        description="re-solve with GNC after each update that brought new loops; drop loops of weight 0 "
+        "(false: loops stay under robust_kernel alone, which, scaled to a loop's centimetre noise, mutes "
+        "every loop that has to close more drift than that: the run then removes no long drift)",
     )
     gnc_loss: Literal["gm", "tls"] = "tls"
     gnc_start: Literal["least_squares", "estimate"] = Field(
